@@ -1,0 +1,105 @@
+"""Constant-velocity Kalman filtering of cylinders and the Kalman-consensus update.
+
+State x = (x, y, z, w, h, vx, vy) (paper sec. 3.1, with the last two read as velocities,
+see NOTES.md).  The measurement is the full 7-d cylinder z (eq. 1-2 plus the velocity
+from the last association), so H = I.  Every function is batched over trackers: the
+leading axis of each array indexes trackers.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+STATE_DIM = 7
+POSITION = slice(0, 2)   # x, y
+VELOCITY = slice(5, 7)   # vx, vy
+H = np.eye(STATE_DIM)
+
+
+def transition_matrix(dt: float) -> np.ndarray:
+    """Constant-velocity transition F(dt): ground position integrates velocity; base
+    height, width and height are constant."""
+    F = np.eye(STATE_DIM)
+    F[0, 5] = F[1, 6] = dt
+    return F
+
+
+def process_noise(dt: float, accel_std: float, shape_std: float) -> np.ndarray:
+    """Process noise Q(dt): white acceleration (std ``accel_std`` m/s^2) on the ground
+    motion, a random walk (std ``shape_std`` m per step) on base height, width, height."""
+    q = accel_std ** 2
+    Q = np.zeros((STATE_DIM, STATE_DIM))
+    for p, v in ((0, 5), (1, 6)):
+        Q[p, p] = q * dt ** 4 / 4.0
+        Q[p, v] = Q[v, p] = q * dt ** 3 / 2.0
+        Q[v, v] = q * dt ** 2
+    Q[2, 2] = Q[3, 3] = Q[4, 4] = shape_std ** 2
+    return Q
+
+
+def predict(x: np.ndarray, P: np.ndarray, F: np.ndarray, Q: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Kalman prediction x̄ = F x̂, P̄ = F P F^T + Q for (n, 7) states and (n, 7, 7)
+    covariances."""
+    return x @ F.T, F @ P @ F.T + Q
+
+
+def information_form(z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. (3): u = H^T R^-1 z and U = H^T R^-1 H for (n, 7) measurements with (n, 7, 7)
+    covariances.  Infinite variances may be encoded as zero rows/columns of R^-1 by
+    passing ``R`` already inverted; see :func:`information_from_precision`."""
+    R_inv = np.linalg.inv(R)
+    return information_from_precision(z, R_inv)
+
+
+def information_from_precision(z: np.ndarray, R_inv: np.ndarray
+                               ) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. (3) given the measurement precision R^-1 directly, so that components that
+    were not measured (precision 0, e.g. velocity before a second association) carry no
+    information."""
+    U = H.T @ R_inv @ H
+    u = np.einsum("ij,njk,nk->ni", H.T, R_inv, z)
+    return u, U
+
+
+def sum_information(owners: np.ndarray, u: np.ndarray, U: np.ndarray, count: int
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. (4): y_i = sum_C u_i^C and S_i = sum_C U_i^C.
+
+    ``owners[k]`` is the local tracker that contribution k (from any camera, the local
+    one included) refers to; the result has one row per local tracker, zeros where none
+    contributed."""
+    y = np.zeros((count, STATE_DIM))
+    S = np.zeros((count, STATE_DIM, STATE_DIM))
+    np.add.at(y, owners, u)
+    np.add.at(S, owners, U)
+    return y, S
+
+
+def consensus_gain(M: np.ndarray) -> np.ndarray:
+    """gamma = 1 / (||M|| + 1) of eq. (5), with the Frobenius norm, per tracker.
+
+    Of the three weights in use (this one, the paper's; Olfati-Saber's eps/(1+||P||);
+    the authors' code 1/(trace(M^T M)^2 + 1)), this keeps gamma * M a contraction for
+    any M (its eigenvalues are below ||M||/(||M||+1) < 1), which is what keeps a chain
+    of cameras from oscillating; tests/test_kalman.py checks it."""
+    return 1.0 / (np.linalg.norm(M, axis=(1, 2)) + 1.0)
+
+
+def kalman_consensus_update(x_pred: np.ndarray, P_pred: np.ndarray, y: np.ndarray,
+                            S: np.ndarray, disagreement: np.ndarray
+                            ) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. (5), Kalman-consensus update (Soto et al. 2009):
+
+    x̂ = x̄ + M (y - S x̄) + gamma M sum_C (x̄_C - x̄),   M = (P̄^-1 + S)^-1.
+
+    ``disagreement`` is sum_C (x̄_C - x̄) over the neighbours that track the same person
+    (zeros where none does).  Returns the estimate and its covariance M.  With zero
+    disagreement this is the centralized information filter update.
+    """
+    M = np.linalg.inv(np.linalg.inv(P_pred) + S)
+    M = 0.5 * (M + np.swapaxes(M, 1, 2))
+    innovation = y - np.einsum("nij,nj->ni", S, x_pred)
+    gamma = consensus_gain(M)[:, None]
+    x = x_pred + np.einsum("nij,nj->ni", M, innovation + gamma * disagreement)
+    return x, M

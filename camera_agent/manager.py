@@ -1,0 +1,284 @@
+"""The per-camera distributed tracker (sec. 4) and the centralized baseline.
+
+A :class:`CameraTracker` runs one camera's cycle in three calls, so that the same object
+serves the in-process pipeline and a networked agent alike:
+
+1. ``observe(frame)``: prediction, eq. (1)-(3) and local data association (sec. 4.2);
+2. ``outgoing()``: the :class:`protocol.TrackerMessage` for the neighbours;
+3. ``fuse(messages)``: the distributed tracker manager (sec. 4.3) links the neighbours'
+   trackers to local ones (look-up tables first, then Euclidean gate + appearance +
+   Hungarian), creates local trackers for unmatched ones, and the Kalman-consensus
+   filter (eq. 4-5) fuses everything.
+
+The paper runs the filter before the manager.  We link first and fuse second, so that a
+neighbour's tracker matched this frame contributes its information this frame rather
+than the next; births from neighbours are fused in the same call for the same reason.
+"""
+
+from __future__ import annotations
+
+import time as _time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Iterable
+
+import numpy as np
+
+from protocol import TrackerMessage
+
+from . import association as lda
+from .geometry import PinholeCamera
+from .kalman import POSITION, STATE_DIM, sum_information
+from .measurement import SensorNoise, cylinder_measurements
+from .tracks import Contributions, TrackerConfig, TrackSet
+
+#: Prior covariance of a tracker created from a neighbour's (whose P is not sent,
+#: sec. 4.3): a metre on the ground, the usual person-size spread, unknown velocity.
+NEIGHBOUR_PRIOR_STD = np.array([1.0, 1.0, 0.2, 0.2, 0.3, 1.5, 1.5])
+
+
+@dataclass(frozen=True)
+class TrackEstimates:
+    """What a tracker reports: its confirmed, recently supported trackers."""
+
+    ids: np.ndarray         # (n,) local ids
+    global_ids: np.ndarray  # (n,) consensus ids
+    x: np.ndarray           # (n, 7)
+    P: np.ndarray           # (n, 7, 7)
+
+
+@dataclass
+class Timings:
+    """Accumulated wall time per module (seconds) and how many trackers it handled."""
+
+    seconds: dict[str, float] = field(default_factory=lambda: defaultdict(float))
+    trackers: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    calls: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+
+    def add(self, name: str, start: float, trackers: int) -> None:
+        self.seconds[name] += _time.perf_counter() - start
+        self.trackers[name] += trackers
+        self.calls[name] += 1
+
+
+def _estimates(tracks: TrackSet) -> TrackEstimates:
+    idx = tracks.reportable()
+    return TrackEstimates(tracks.ids[idx].copy(), tracks.global_ids[idx].copy(),
+                          tracks.x[idx].copy(), tracks.P[idx].copy())
+
+
+class CameraTracker:
+    """One camera's distributed tracker (static camera, or a drone's camera)."""
+
+    def __init__(self, camera_id: str, config: TrackerConfig = TrackerConfig(),
+                 noise: SensorNoise = SensorNoise(), feature_dim: int = 512):
+        self.camera_id = camera_id
+        self.noise = noise
+        self.tracks = TrackSet(camera_id, config, feature_dim)
+        self.timings = Timings()
+        self._own = Contributions.empty()
+
+    @property
+    def config(self) -> TrackerConfig:
+        return self.tracks.config
+
+    def observe(self, frame: int, time: float, camera: PinholeCamera, boxes: np.ndarray,
+                depth: np.ndarray, features: np.ndarray) -> None:
+        """Predict to this frame and associate this camera's detections (sec. 4.2)."""
+        start = _time.perf_counter()
+        self.tracks.predict(frame, time)
+        meas = cylinder_measurements(camera, boxes, depth, features, self.noise)
+        self._own, unmatched = self.tracks.associate(meas)
+        self.tracks.birth_from(meas, unmatched)
+        self.timings.add("association", start, len(self.tracks))
+
+    def outgoing(self) -> TrackerMessage:
+        """The message for the neighbours: confirmed trackers' predictions, this camera's
+        information (eq. 3, summed over its own measurements), look-up tables, and the
+        gallery of trackers not announced before (appearance is sent once, sec. 4.3)."""
+        t = self.tracks
+        idx = np.flatnonzero(t.confirmed)
+        u, U = sum_information(self._own.owners, self._own.u, self._own.U, len(t))
+        new = idx[~t.appearance_sent[idx] & t.gallery_valid[idx].any(axis=1)]
+        appearance = {int(t.ids[k]): t.gallery[k][t.gallery_valid[k]] for k in new}
+        t.appearance_sent[new] = True
+        return TrackerMessage(
+            sender=self.camera_id, frame=t.frame, stamp=float(t.time or 0.0),
+            ids=t.ids[idx], global_ids=t.global_ids[idx], births=t.births[idx],
+            predictions=t.x[idx], info_vectors=u[idx], info_matrices=U[idx],
+            misses=t.misses[idx],
+            lookup={int(t.ids[k]): dict(t.lookup[k]) for k in idx},
+            appearance=appearance)
+
+    def fuse(self, messages: Iterable[TrackerMessage]) -> None:
+        """Distributed tracker manager (sec. 4.3) then the Kalman-consensus update
+        (eq. 4-5) with the neighbours' messages of this frame (none: single view)."""
+        start = _time.perf_counter()
+        t = self.tracks
+        contributions = self._own
+        linked: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        for msg in sorted(messages, key=lambda m: m.sender):
+            if len(msg.ids) == 0 or msg.sender == self.camera_id:
+                continue
+            link = self._link(msg)
+            keep = np.flatnonzero(link >= 0)
+            local = link[keep]
+            contributions = contributions.concat(Contributions(
+                local, msg.info_vectors[keep].astype(float),
+                msg.info_matrices[keep].astype(float)))
+            self._share_identity(msg, keep, local)
+            linked.append((local, msg.predictions[keep].astype(float), msg.misses[keep]))
+        self.timings.add("manager", start, len(t))
+        start = _time.perf_counter()
+        disagreement = np.zeros((len(t), STATE_DIM))
+        for local, x_c, _ in linked:
+            np.add.at(disagreement, local, x_c - t.x[local])
+        t.update(contributions, disagreement)
+        # A tracker stays alive while any neighbour still measures the person: the
+        # support travels hop by hop along the graph.
+        for local, _, misses in linked:
+            np.minimum.at(t.misses, local, misses)
+        t.lifecycle()
+        self._own = Contributions.empty()
+        self.timings.add("filter", start, len(t))
+
+    # -- the distributed tracker manager ---------------------------------------------
+    def _link(self, msg: TrackerMessage) -> np.ndarray:
+        """Local tracker index for every tracker of ``msg``; creates local trackers for
+        the neighbour's trackers that match none (sec. 4.3)."""
+        t, cfg, me, sender = self.tracks, self.config, self.camera_id, msg.sender
+        n_c = len(msg.ids)
+        link = np.full(n_c, -1)
+        position = {int(i): k for k, i in enumerate(msg.ids)}
+        taken: set[int] = set()
+        # 1. Look-up tables: ours naming their tracker, or theirs naming ours.
+        local_of = {int(i): k for k, i in enumerate(t.ids)}
+        for k, lut in enumerate(t.lookup):
+            j = position.get(lut.get(sender, -1))
+            if j is not None and link[j] < 0:
+                link[j], _ = k, taken.add(k)
+        for j, nid in enumerate(msg.ids):
+            k = local_of.get(msg.lookup.get(int(nid), {}).get(me, -1))
+            if link[j] < 0 and k is not None and k not in taken:
+                link[j], _ = k, taken.add(k)
+        x_c = msg.predictions.astype(float)
+        linked = np.flatnonzero(link >= 0)
+        far = np.linalg.norm(t.x[link[linked], POSITION] - x_c[linked, :2], axis=1) > cfg.link_break_m
+        for j in linked[far]:
+            t.lookup[link[j]].pop(sender, None)
+            taken.discard(int(link[j]))
+            link[j] = -1
+        # 2. Euclidean gate and appearance, Hungarian, for the rest.
+        free_c = np.flatnonzero(link < 0)
+        free_l = np.array([k for k in range(len(t)) if k not in taken], dtype=int)
+        if len(free_c) and len(free_l):
+            dist = lda.euclidean_xy(t.x[free_l, POSITION], x_c[free_c, :2])
+            s_d = lda.geometric_similarity(dist, cfg.dtm_gate_m, cfg.dtm_gate_m)
+            s_a = self._neighbour_appearance(msg, free_c, free_l)
+            cost = lda.association_cost(s_d, s_a, dist < cfg.dtm_gate_m,
+                                        cfg.dtm_appearance_gate + 1e-9)
+            r, c = lda.assign(cost)
+            link[free_c[c]] = free_l[r]
+        # 3. Births from neighbours' trackers that match none of ours.
+        speed = np.linalg.norm(x_c[:, 5:7], axis=1)
+        born = np.flatnonzero((link < 0) & (msg.misses <= cfg.neighbour_birth_misses)
+                              & (speed <= cfg.max_speed))
+        if len(born):
+            link[born] = self._birth_from_neighbour(msg, born)
+        return link
+
+    def _neighbour_appearance(self, msg: TrackerMessage, cols: np.ndarray,
+                              rows: np.ndarray) -> np.ndarray:
+        """Eq. (9) between our galleries and the galleries a neighbour sent with new
+        trackers (1, i.e. no evidence, where either is missing)."""
+        t = self.tracks
+        s_a = np.ones((len(rows), len(cols)))
+        for c, j in enumerate(cols):
+            feats = msg.appearance.get(int(msg.ids[j]))
+            if feats is not None and len(feats):
+                s_a[:, c] = lda.appearance_similarity(
+                    feats.astype(np.float32), t.gallery[rows], t.gallery_valid[rows]).min(axis=1)
+        return s_a
+
+    def _birth_from_neighbour(self, msg: TrackerMessage, born: np.ndarray) -> np.ndarray:
+        """Local trackers initialised from a neighbour's: its prediction, identity,
+        look-up table and, when it was sent, its gallery."""
+        t = self.tracks
+        B, D = self.config.gallery_budget, t.feature_dim
+        gallery = np.zeros((len(born), B, D), np.float32)
+        valid = np.zeros((len(born), B), bool)
+        for r, j in enumerate(born):
+            feats = msg.appearance.get(int(msg.ids[j]))
+            if feats is not None and len(feats):
+                g = min(len(feats), B)
+                gallery[r, :g], valid[r, :g] = feats[:g], True
+        P = np.broadcast_to(np.diag(NEIGHBOUR_PRIOR_STD ** 2), (len(born), STATE_DIM, STATE_DIM))
+        lookups = [dict(msg.lookup.get(int(msg.ids[j]), {})) for j in born]
+        new = t.add(msg.predictions[born].astype(float), P.copy(), confirmed=True,
+                    global_ids=msg.global_ids[born], births=msg.births[born],
+                    gallery=gallery, gallery_valid=valid, lookups=lookups)
+        t.misses[new] = msg.misses[born]
+        # Announced by the neighbour already; we have nothing of our own to add yet.
+        t.appearance_sent[new] = True
+        return new
+
+    def _share_identity(self, msg: TrackerMessage, keep: np.ndarray, local: np.ndarray
+                        ) -> None:
+        """Look-up tables and consensus ids of linked pairs (sec. 4.3): record the
+        neighbour's id, learn its table, and keep the earliest-born global id, so that
+        ids agree once messages have traversed the graph."""
+        t, sender = self.tracks, msg.sender
+        their_gid, their_birth = msg.global_ids[keep], msg.births[keep]
+        for k, nid in zip(local, msg.ids[keep]):
+            lut = t.lookup[k]
+            lut[sender] = int(nid)
+            for cam, lid in msg.lookup.get(int(nid), {}).items():
+                if cam != self.camera_id:
+                    lut.setdefault(cam, lid)
+        older = (their_birth < t.births[local]) | (
+            (their_birth == t.births[local]) & (their_gid < t.global_ids[local]))
+        t.global_ids[local[older]] = their_gid[older]
+        t.births[local[older]] = their_birth[older]
+        t.confirmed[local] = True
+
+    def estimates(self) -> TrackEstimates:
+        return _estimates(self.tracks)
+
+
+class CentralTracker:
+    """The centralized upper bound: one filter fed by every camera's measurements.
+
+    Each camera's frame is associated with the common trackers in turn (a tracker can
+    take one detection per camera); unmatched detections start trackers that the next
+    cameras can already match.  All information of the frame is then summed and
+    applied in one information-filter update (eq. 4-5 with no consensus term).
+    """
+
+    def __init__(self, config: TrackerConfig = TrackerConfig(),
+                 noise: SensorNoise = SensorNoise(), feature_dim: int = 512,
+                 owner: str = "central"):
+        self.noise = noise
+        self.tracks = TrackSet(owner, config, feature_dim)
+        self.timings = Timings()
+
+    def step(self, frame: int, time: float,
+             observations: Iterable[tuple[PinholeCamera, np.ndarray, np.ndarray, np.ndarray]]
+             ) -> None:
+        """One frame: ``observations`` are (camera, boxes, depth, features) per camera."""
+        start = _time.perf_counter()
+        t = self.tracks
+        t.predict(frame, time)
+        contributions = Contributions.empty()
+        for camera, boxes, depth, features in observations:
+            meas = cylinder_measurements(camera, boxes, depth, features, self.noise)
+            own, unmatched = t.associate(meas)
+            contributions = contributions.concat(own)
+            t.birth_from(meas, unmatched)
+        self.timings.add("association", start, len(t))
+        start = _time.perf_counter()
+        t.update(contributions)
+        t.lifecycle()
+        self.timings.add("filter", start, len(t))
+
+    def estimates(self) -> TrackEstimates:
+        return _estimates(self.tracks)

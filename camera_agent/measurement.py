@@ -1,0 +1,110 @@
+"""Detections to cylinder measurements with their noise (paper eq. 1-2 and R).
+
+The paper leaves R unspecified; the authors' code scales it with the cylinder height.
+We derive it from the sensor's own noise figures instead (pixel noise of the box corners
+and the depth noise), linearising eq. (1)-(2), so that far people get a larger,
+ray-elongated R: the filter then trusts a near camera more than a far one, which is
+what the information-form fusion of eq. (4) needs to weigh cameras correctly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .geometry import PinholeCamera
+from .kalman import STATE_DIM
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """What a camera agent knows about its own sensor (defaults: the simulator's)."""
+
+    box_noise_frac: float = 0.05   # std of each box corner, fraction of box height
+    depth_noise_rel: float = 0.02  # depth std = rel * range + abs
+    depth_noise_abs: float = 0.05
+
+
+@dataclass(frozen=True)
+class Measurements:
+    """Cylinder measurements of one camera frame: z5 = (x, y, z, w, h) with covariance."""
+
+    z: np.ndarray        # (n, 5)
+    R: np.ndarray        # (n, 5, 5)
+    boxes: np.ndarray    # (n, 4) the detections they came from
+    features: np.ndarray  # (n, D)
+    isolated: np.ndarray  # (n,) bool: box overlaps no other detection (clean appearance)
+
+    def __len__(self) -> int:
+        return len(self.z)
+
+
+def cylinder_measurements(camera: PinholeCamera, boxes: np.ndarray, depth: np.ndarray,
+                          features: np.ndarray, noise: SensorNoise) -> Measurements:
+    """Eq. (1)-(2) for a frame of detections, plus the covariance of each measurement.
+
+    Position covariance: the foot point p_r = d (1, (v_x - c_x)/f, (v_y - c_y)/f) of eq. (1)
+    has Jacobian J = [r, (0, d/f, 0), (0, 0, d/f)] with respect to (d, v_x, v_y); depth
+    std sigma_d = rel * range + abs, pixel std of u (mean of two corners) and v (one
+    corner); Sigma = J diag(.) J^T, rotated to the world by eq. (2)'s R.  Depth noise
+    therefore spreads along the viewing ray, not the optical axis.  Width and height:
+    two corners each, plus the relative depth error.
+    """
+    boxes = np.asarray(boxes, dtype=float).reshape(-1, 4)
+    depth = np.asarray(depth, dtype=float).reshape(-1)
+    n = len(boxes)
+    cyl = camera.boxes_to_cylinders(boxes, depth)
+    box_h = boxes[:, 3] - boxes[:, 1]
+    sigma_px = noise.box_noise_frac * np.abs(box_h)
+    scale = depth / camera.focal
+    J = np.zeros((n, 3, 3))
+    J[:, 0, 0] = 1.0
+    J[:, 1, 0] = (0.5 * (boxes[:, 0] + boxes[:, 2]) - camera.cx) / camera.focal
+    J[:, 2, 0] = (boxes[:, 3] - camera.cy) / camera.focal
+    # the sensor's depth noise grows with the range |p_r| = d |r|
+    sigma_d = noise.depth_noise_rel * depth * np.linalg.norm(J[:, :, 0], axis=1) + noise.depth_noise_abs
+    J[:, 1, 1] = J[:, 2, 2] = scale
+    stds = np.stack([sigma_d, sigma_px / np.sqrt(2.0), sigma_px], axis=1)
+    cam_cov = (J * stds[:, None, :] ** 2) @ np.swapaxes(J, 1, 2)
+    R = np.zeros((n, 5, 5))
+    R[:, :3, :3] = camera.rotation @ cam_cov @ camera.rotation.T
+    rel_d = sigma_d / np.maximum(depth, 1e-6)
+    size_rel_var = 2.0 * (sigma_px / np.maximum(box_h, 1e-6)) ** 2 + rel_d ** 2
+    R[:, 3, 3] = cyl[:, 3] ** 2 * size_rel_var + 1e-4
+    R[:, 4, 4] = cyl[:, 4] ** 2 * size_rel_var + 1e-4
+    return Measurements(z=cyl, R=R, boxes=boxes,
+                        features=np.asarray(features, dtype=np.float32),
+                        isolated=boxes_isolated(boxes))
+
+
+def boxes_isolated(boxes: np.ndarray) -> np.ndarray:
+    """True for boxes that overlap no other box of the frame.  An overlapped detection's
+    appearance is mixed with its occluder's, so only isolated ones feed galleries."""
+    n = len(boxes)
+    if n < 2:
+        return np.ones(n, dtype=bool)
+    x1 = np.maximum(boxes[:, None, 0], boxes[None, :, 0])
+    y1 = np.maximum(boxes[:, None, 1], boxes[None, :, 1])
+    x2 = np.minimum(boxes[:, None, 2], boxes[None, :, 2])
+    y2 = np.minimum(boxes[:, None, 3], boxes[None, :, 3])
+    overlap = (x2 > x1) & (y2 > y1)
+    np.fill_diagonal(overlap, False)
+    return ~overlap.any(axis=1)
+
+
+def full_measurement(z5: np.ndarray, R5: np.ndarray, velocity: np.ndarray,
+                     velocity_var: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The 7-d measurement z = (x, y, z, w, h, vx, vy) and its precision R^-1.
+
+    ``velocity_var`` (n, 2) is the per-axis variance of the velocity measured from the last
+    association (paper sec. 4.1); ``inf`` where there is no previous association, which
+    gives that part zero precision (no information) rather than a made-up value.
+    """
+    n = len(z5)
+    z = np.concatenate([z5, np.nan_to_num(velocity)], axis=1)
+    precision = np.zeros((n, STATE_DIM, STATE_DIM))
+    precision[:, :5, :5] = np.linalg.inv(R5)
+    inv_v = np.where(np.isfinite(velocity_var), 1.0 / velocity_var, 0.0)
+    precision[:, 5, 5], precision[:, 6, 6] = inv_v[:, 0], inv_v[:, 1]
+    return z, precision

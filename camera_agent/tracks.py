@@ -1,0 +1,363 @@
+"""A camera's set of trackers: prediction, local data association, update, lifecycle.
+
+This is the part of one camera's cycle that needs no neighbour (sec. 4.1-4.2); the
+distributed tracker manager (``manager.py``) and the centralized filter build on it.
+Arrays are structure-of-arrays over trackers so that every step is vectorised.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import association as lda
+from .kalman import (POSITION, STATE_DIM, information_from_precision,
+                     kalman_consensus_update, predict, process_noise, sum_information,
+                     transition_matrix)
+from .measurement import Measurements, full_measurement
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Tracker parameters.  Defaults follow the paper's sec. 6.4 where its units are
+    usable, and the predecessor tracker (NOTES.md) for the lifecycle.
+
+    The paper's tau_dLDA = 1 and alpha = 700 belong to a distance scale it does not
+    state; we gate the Mahalanobis distance in standard deviations instead (3 sigma,
+    about 99 % of true pairs for 2 dof) and take alpha = the gate, so s_d spans [0, 1)
+    inside the gate like s_a does and the product cost weighs both cues alike.
+    """
+
+    lda_gate: float = 5.0             # tau_dLDA, Mahalanobis distance in std units
+    lda_alpha: float = 5.0            # alpha of eq. (6)
+    lda_appearance_gate: float = 0.55  # tau_aLDA (paper)
+    lda_geometric_only_gate: float = 3.0  # second pass without appearance (occlusions)
+    lda_max_distance_m: float = 4.0   # metres; bounds the gate of very uncertain trackers
+    dtm_gate_m: float = 2.0           # tau_dDTM, metres (paper)
+    dtm_appearance_gate: float = 1.0  # appearance gate of the manager (paper)
+    link_break_m: float = 3.0         # a look-up link whose trackers drift apart is dropped
+    gallery_budget: int = 10          # paper
+    gallery_every: int = 2            # a new gallery feature every N associations
+    confirm_hits: int = 2             # births after 2 detections (predecessor code)
+    tentative_max_misses: int = 0     # a tentative tracker missed once is dropped
+    max_misses: int = 15              # deaths after 15 frames lost (predecessor code)
+    report_max_misses: int = 8        # trackers coasting longer are not reported
+    accel_std: float = 1.0            # m/s^2, pedestrians turning and avoiding
+    shape_std: float = 0.01           # m per frame on z, w, h
+    init_velocity_std: float = 1.5    # m/s, a new tracker's velocity is unknown
+    max_velocity_dt: float = 2.0      # s; older associations give no velocity measurement
+    max_speed: float = 3.0            # m/s; a faster "velocity measurement" is a wrong pair
+    neighbour_birth_misses: int = 1   # a neighbour's tracker must be this fresh to copy
+    merge_gate: float = 2.0           # confirmed trackers closer than this (Mahalanobis,
+    merge_velocity: float = 1.0       # std units), moving alike (m/s) and looking alike
+    merge_appearance: float = 0.4     # (gallery cosine distance) are one person
+
+
+def global_id_base(camera_id: str) -> int:
+    """Global (consensus) ids of trackers born at a camera: a 23-bit hash of the camera
+    id in the high bits and the local id in the low 32, so ids are unique across the
+    network without coordination."""
+    return (zlib.crc32(camera_id.encode()) & 0x7FFFFF) << 32
+
+
+@dataclass
+class Contributions:
+    """Information-form contributions (eq. 3) that refer to local trackers."""
+
+    owners: np.ndarray  # (k,) local tracker index
+    u: np.ndarray       # (k, 7)
+    U: np.ndarray       # (k, 7, 7)
+
+    @classmethod
+    def empty(cls) -> "Contributions":
+        return cls(np.zeros(0, dtype=int), np.zeros((0, STATE_DIM)),
+                   np.zeros((0, STATE_DIM, STATE_DIM)))
+
+    def concat(self, other: "Contributions") -> "Contributions":
+        return Contributions(np.concatenate([self.owners, other.owners]),
+                             np.concatenate([self.u, other.u]),
+                             np.concatenate([self.U, other.U]))
+
+
+@dataclass
+class TrackSet:
+    """Trackers of one camera (or of the centralized filter)."""
+
+    owner: str
+    config: TrackerConfig
+    feature_dim: int = 512
+    ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    global_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    births: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    x: np.ndarray = field(default_factory=lambda: np.zeros((0, STATE_DIM)))
+    P: np.ndarray = field(default_factory=lambda: np.zeros((0, STATE_DIM, STATE_DIM)))
+    hits: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    misses: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    confirmed: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    last_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    last_time: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    gallery: np.ndarray | None = None        # (n, B, D) float32
+    gallery_valid: np.ndarray | None = None  # (n, B) bool
+    gallery_scores: np.ndarray | None = None  # (n, B)
+    gallery_assoc: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    appearance_sent: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    lookup: list[dict[str, int]] = field(default_factory=list)
+    time: float | None = None
+    frame: int = 0
+    next_id: int = 1
+
+    def __post_init__(self) -> None:
+        B, D = self.config.gallery_budget, self.feature_dim
+        if self.gallery is None:
+            self.gallery = np.zeros((0, B, D), dtype=np.float32)
+            self.gallery_valid = np.zeros((0, B), dtype=bool)
+            self.gallery_scores = np.zeros((0, B))
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    _PER_TRACK = ("ids", "global_ids", "births", "x", "P", "hits", "misses", "confirmed",
+                  "last_xy", "last_time", "gallery", "gallery_valid", "gallery_scores",
+                  "gallery_assoc", "appearance_sent")
+
+    # -- membership ------------------------------------------------------------------
+    def keep(self, mask: np.ndarray) -> None:
+        """Keep only the trackers where ``mask`` is True."""
+        for name in self._PER_TRACK:
+            setattr(self, name, getattr(self, name)[mask])
+        self.lookup = [lut for lut, k in zip(self.lookup, mask) if k]
+
+    def add(self, x: np.ndarray, P: np.ndarray, *, confirmed: bool,
+            global_ids: np.ndarray | None = None, births: np.ndarray | None = None,
+            gallery: np.ndarray | None = None, gallery_valid: np.ndarray | None = None,
+            last_xy: np.ndarray | None = None, last_time: float = np.nan,
+            lookups: list[dict[str, int]] | None = None) -> np.ndarray:
+        """Append trackers; returns their indices.  Unless given, each gets a global id of
+        its own, born now."""
+        n = len(x)
+        B, D = self.config.gallery_budget, self.feature_dim
+        ids = np.arange(self.next_id, self.next_id + n, dtype=np.int64)
+        self.next_id += n
+        start = len(self)
+        new = {
+            "ids": ids,
+            "global_ids": global_id_base(self.owner) + ids if global_ids is None
+            else np.asarray(global_ids, dtype=np.int64),
+            "births": np.full(n, self.frame, dtype=np.int64) if births is None
+            else np.asarray(births, dtype=np.int64),
+            "x": x, "P": P,
+            "hits": np.ones(n, dtype=np.int64), "misses": np.zeros(n, dtype=np.int64),
+            "confirmed": np.full(n, confirmed),
+            "last_xy": np.full((n, 2), np.nan) if last_xy is None else last_xy,
+            "last_time": np.full(n, last_time),
+            "gallery": np.zeros((n, B, D), np.float32) if gallery is None else gallery,
+            "gallery_valid": np.zeros((n, B), bool) if gallery_valid is None else gallery_valid,
+            "gallery_scores": np.zeros((n, B)),
+            "gallery_assoc": np.zeros(n, dtype=np.int64),
+            "appearance_sent": np.zeros(n, dtype=bool),
+        }
+        for name in self._PER_TRACK:
+            setattr(self, name, np.concatenate([getattr(self, name), new[name]]))
+        self.lookup.extend(lookups if lookups is not None else [{} for _ in range(n)])
+        for k in range(start, start + n):
+            # A neighbour's table may name another of our trackers for this person;
+            # this tracker's own entry is always itself.
+            self.lookup[k][self.owner] = int(self.ids[k])
+        return np.arange(start, start + n)
+
+    # -- the cycle -------------------------------------------------------------------
+    def predict(self, frame: int, time: float) -> None:
+        """Advance every tracker to ``time`` with the constant-velocity model; every
+        tracker counts one more miss until something updates it."""
+        if self.time is not None and len(self):
+            dt = time - self.time
+            self.x, self.P = predict(self.x, self.P, transition_matrix(dt),
+                                     process_noise(dt, self.config.accel_std,
+                                                   self.config.shape_std))
+        self.time, self.frame = time, frame
+        self.misses = self.misses + 1
+
+    def initial_covariance(self, R5: np.ndarray) -> np.ndarray:
+        """Covariance of a tracker born from a measurement: R on the cylinder, and an
+        uninformative velocity."""
+        P = np.zeros((len(R5), STATE_DIM, STATE_DIM))
+        P[:, :5, :5] = R5
+        P[:, 5, 5] = P[:, 6, 6] = self.config.init_velocity_std ** 2
+        return P
+
+    def associate(self, meas: Measurements) -> tuple[Contributions, np.ndarray]:
+        """Local data association (sec. 4.2) of one camera frame with the trackers.
+
+        Confirmed trackers are matched first, tentative ones to what is left (as in the
+        predecessor code), each stage by eq. (6)-(9) and the Hungarian algorithm.
+        Returns the information-form contributions of the matched measurements and the
+        indices of unmatched measurements.  Matched trackers' hits, galleries and
+        last-association memory are updated here.
+        """
+        cfg = self.config
+        m = len(meas)
+        if m == 0 or len(self) == 0:
+            return Contributions.empty(), np.arange(m)
+        d_m = lda.mahalanobis_xy(self.x[:, POSITION], self.P[:, POSITION, POSITION],
+                                 meas.z[:, :2], meas.R[:, :2, :2])
+        # A tracker that only follows its neighbours by consensus (eq. 5 moves x̄ but
+        # never shrinks P̄) grows a huge covariance; the metric cap keeps its
+        # Mahalanobis gate from swallowing detections of people far away.
+        near = lda.euclidean_xy(self.x[:, POSITION], meas.z[:, :2]) < cfg.lda_max_distance_m
+        d_m = np.where(near, d_m, np.inf)
+        s_d = lda.geometric_similarity(d_m, cfg.lda_alpha, cfg.lda_gate)
+        s_a = lda.appearance_similarity(meas.features, self.gallery, self.gallery_valid)
+        cost = lda.association_cost(s_d, s_a, d_m < cfg.lda_gate, cfg.lda_appearance_gate)
+        # Occlusion mixes a detection's appearance with its occluder's, which can push
+        # a true pair past the appearance gate; a second pass on geometry alone (tighter
+        # gate) gives such detections to confirmed trackers that found nothing, rather
+        # than letting them start a duplicate.
+        geometric = np.where(d_m < cfg.lda_geometric_only_gate, s_d, lda.FORBIDDEN)
+        rows_all, cols_all = [], []
+        free = np.ones(m, dtype=bool)
+        taken = np.zeros(len(self), dtype=bool)
+        for stage, stage_cost in ((self.confirmed, cost), (self.confirmed, geometric),
+                                  (~self.confirmed, cost)):
+            track_idx = np.flatnonzero(stage & ~taken)
+            meas_idx = np.flatnonzero(free)
+            r, c = lda.assign(stage_cost[np.ix_(track_idx, meas_idx)])
+            rows_all.append(track_idx[r])
+            cols_all.append(meas_idx[c])
+            free[meas_idx[c]] = False
+            taken[track_idx[r]] = True
+        rows, cols = np.concatenate(rows_all), np.concatenate(cols_all)
+        contrib = self._contributions(rows, cols, meas)
+        self._remember(rows, cols, meas)
+        return contrib, np.flatnonzero(free)
+
+    def _contributions(self, rows: np.ndarray, cols: np.ndarray, meas: Measurements
+                       ) -> Contributions:
+        """Eq. (3) for matched pairs, with the velocity measured since the tracker's last
+        association (sec. 4.1); none when that is unknown or too old."""
+        z5, R5 = meas.z[cols], meas.R[cols]
+        dt = self.time - self.last_time[rows]
+        usable = np.isfinite(dt) & (dt > 0) & (dt <= self.config.max_velocity_dt)
+        safe_dt = np.where(usable, dt, 1.0)
+        velocity = (z5[:, :2] - self.last_xy[rows]) / safe_dt[:, None]
+        usable &= np.linalg.norm(np.nan_to_num(velocity), axis=1) <= self.config.max_speed
+        pos_var = 2.0 * np.stack([R5[:, 0, 0], R5[:, 1, 1]], axis=1)
+        vel_var = pos_var / safe_dt[:, None] ** 2 + (self.config.accel_std * safe_dt[:, None]) ** 2
+        vel_var = np.where(usable[:, None], vel_var, np.inf)
+        velocity = np.where(usable[:, None], velocity, 0.0)
+        z, precision = full_measurement(z5, R5, velocity, vel_var)
+        u, U = information_from_precision(z, precision)
+        return Contributions(rows, u, U)
+
+    def _remember(self, rows: np.ndarray, cols: np.ndarray, meas: Measurements) -> None:
+        """Hits, last association and the galleries of eq. (7)-(8) for matched pairs."""
+        self.hits[rows] += 1
+        self.misses[rows] = 0
+        self.last_xy[rows] = meas.z[cols, :2]
+        self.last_time[rows] = self.time
+        clean = meas.isolated[cols]
+        rows, cols = rows[clean], cols[clean]
+        if len(rows) == 0:
+            return
+        feats = meas.features[cols]
+        self.gallery_scores[rows] = lda.gallery_scores_update(
+            self.gallery[rows], self.gallery_valid[rows], self.gallery_scores[rows], feats)
+        self.gallery_assoc[rows] += 1
+        due = (self.gallery_assoc[rows] - 1) % self.config.gallery_every == 0
+        self.add_features(rows[due], feats[due])
+
+    def add_features(self, rows: np.ndarray, feats: np.ndarray) -> None:
+        """Put features into galleries: an empty slot if any, else in place of the
+        lowest-scored component (sec. 4.2)."""
+        if len(rows) == 0:
+            return
+        valid = self.gallery_valid[rows]
+        slot_score = np.where(valid, self.gallery_scores[rows], -np.inf)
+        slot = np.where(valid.all(axis=1), np.argmin(slot_score, axis=1),
+                        np.argmin(valid, axis=1))
+        self.gallery[rows, slot] = feats
+        self.gallery_valid[rows, slot] = True
+        self.gallery_scores[rows, slot] = 0.0
+
+    def birth_from(self, meas: Measurements, idx: np.ndarray) -> np.ndarray:
+        """New tentative trackers from unmatched measurements (velocity unknown)."""
+        if len(idx) == 0:
+            return idx
+        z5, R5 = meas.z[idx], meas.R[idx]
+        x = np.concatenate([z5, np.zeros((len(idx), 2))], axis=1)
+        new = self.add(x, self.initial_covariance(R5), confirmed=False,
+                       last_xy=z5[:, :2].copy(), last_time=self.time)
+        self.add_features(new[meas.isolated[idx]], meas.features[idx][meas.isolated[idx]])
+        return new
+
+    def update(self, contributions: Contributions, disagreement: np.ndarray | None = None
+               ) -> None:
+        """Eq. (4)-(5) over all trackers: sum the information, correct, and add the
+        consensus term; trackers with no information keep their prediction."""
+        if len(self) == 0:
+            return
+        y, S = sum_information(contributions.owners, contributions.u, contributions.U,
+                               len(self))
+        if disagreement is None:
+            disagreement = np.zeros((len(self), STATE_DIM))
+        self.x, self.P = kalman_consensus_update(self.x, self.P, y, S, disagreement)
+        informed = np.zeros(len(self), dtype=bool)
+        informed[contributions.owners[np.abs(contributions.U).sum(axis=(1, 2)) > 0]] = True
+        self.misses[informed] = 0
+
+    def lifecycle(self) -> None:
+        """Confirm trackers with enough hits, merge duplicates, drop tentative ones that
+        missed and confirmed ones lost for too long (see :class:`TrackerConfig`)."""
+        cfg = self.config
+        self.confirmed |= self.hits >= cfg.confirm_hits
+        alive = np.where(self.confirmed, self.misses <= cfg.max_misses,
+                         self.misses <= cfg.tentative_max_misses)
+        alive &= ~self.duplicates()
+        self.keep(alive)
+
+    def duplicates(self) -> np.ndarray:
+        """Mask of confirmed trackers that duplicate an older one.
+
+        One person can end up with two trackers: two cameras' detections of a person
+        each taking one (centralized), or a tracker created from a neighbour's whose
+        estimate lay outside the manager's gate (distributed).  Both then stay alive on
+        different evidence.  A pair whose positions agree within ``merge_gate`` (their
+        joint covariance) and whose velocities agree is one person: the younger goes,
+        and its look-up table passes to the survivor so the neighbours' links follow.
+        People walking side by side also move alike, so their galleries must agree too
+        (or, lacking a gallery, their positions within half the gate).
+        """
+        cfg = self.config
+        drop = np.zeros(len(self), dtype=bool)
+        idx = np.flatnonzero(self.confirmed)
+        if len(idx) < 2:
+            return drop
+        xy, cov = self.x[idx, POSITION], self.P[idx, POSITION, POSITION]
+        d = lda.mahalanobis_xy(xy, cov, xy, cov)
+        dv = np.linalg.norm(self.x[idx, None, 5:7] - self.x[None, idx, 5:7], axis=-1)
+        pair = (d < cfg.merge_gate) & (dv < cfg.merge_velocity)
+        pair &= np.triu(np.ones_like(pair), k=1)
+        for a, b in zip(*np.nonzero(pair)):
+            if not self._look_alike(idx[a], idx[b], d[a, b]):
+                continue
+            keep, go = (idx[a], idx[b]) if self.ids[idx[a]] < self.ids[idx[b]] else (idx[b], idx[a])
+            if drop[keep] or drop[go]:
+                continue
+            drop[go] = True
+            for cam, lid in self.lookup[go].items():
+                self.lookup[keep].setdefault(cam, lid)
+            self.misses[keep] = min(self.misses[keep], self.misses[go])
+        return drop
+
+    def _look_alike(self, a: int, b: int, position_distance: float) -> bool:
+        va, vb = self.gallery_valid[a], self.gallery_valid[b]
+        if not (va.any() and vb.any()):
+            return position_distance < 0.5 * self.config.merge_gate
+        d = lda.cosine_distances(self.gallery[a][va], self.gallery[b][vb][None],
+                                 np.ones((1, int(vb.sum())), bool))
+        return float(d.min()) < self.config.merge_appearance
+
+    def reportable(self) -> np.ndarray:
+        """Indices of the trackers a camera reports as its output."""
+        return np.flatnonzero(self.confirmed & (self.misses <= self.config.report_max_misses))

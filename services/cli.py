@@ -1,0 +1,139 @@
+"""The `ommatidia` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from sim_bridge.site import SiteError, load_site
+
+from .pipeline import MODES, RunRecord, run_scene
+
+DEFAULT_SCENE = "street-busy"
+
+
+class Progress:
+    """A one-line progress bar on stderr (only redrawn a few times a second)."""
+
+    def __init__(self, label: str, stream=sys.stderr):
+        self.label, self.stream = label, stream
+        self.start = self.last = time.perf_counter()
+
+    def __call__(self, done: int, total: int) -> None:
+        now = time.perf_counter()
+        if done < total and now - self.last < 0.25:
+            return
+        self.last = now
+        width = 30
+        filled = int(width * done / max(total, 1))
+        rate = done / max(now - self.start, 1e-9)
+        self.stream.write(f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] "
+                          f"{done}/{total} frames  {rate:5.0f} fps")
+        if done >= total:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+def metrics_table(rec: RunRecord) -> str:
+    """The run's scores as a plain-text table (percent, like the paper)."""
+    img = rec.metrics["image_plane"]
+    rows = [(cam, s) for cam, s in img["per_camera"].items()]
+    rows.append(("median (image)", img["median"]))
+    rows.append(("ground plane", rec.metrics["ground_plane"]))
+    head = f"{'':16s} {'MOTA':>7s} {'IDF1':>7s} {'MOTP':>7s} {'FP':>6s} {'FN':>6s} {'IDSW':>5s}"
+    lines = [f"{rec.site.name}  mode={rec.mode}  seed={rec.seed}  frames={rec.frames}", head]
+    for name, s in rows:
+        lines.append(f"{name:16s} {s['mota']:7.2f} {s['idf1']:7.2f} {s['motp']:7.2f} "
+                     f"{s['fp']:6.0f} {s['fn']:6.0f} {s['idsw']:5.0f}")
+    t = rec.timing_ms
+    lines.append(f"time: {t['total'] / 1e3:.1f} s total, camera cycle {t['camera_cycle']:.2f} ms, "
+                 f"{rec.message_bytes['bytes_per_tracker']:.0f} bytes per tracker per message")
+    return "\n".join(lines)
+
+
+def write_outputs(rec: RunRecord, out: Path) -> None:
+    """--out DIR: per-camera tracker and ground-truth boxes (MOTChallenge txt) and the
+    network's ground-plane tracks and ground truth (CSV)."""
+    from .export import write_ground_csv, write_mot_boxes
+    for cam in rec.camera_boxes:
+        write_mot_boxes(out / f"{cam}_tracks.txt", rec.camera_boxes[cam])
+        write_mot_boxes(out / f"{cam}_gt.txt", rec.truth_boxes[cam])
+    write_ground_csv(out / "network_tracks.csv", rec.network_rows)
+    write_ground_csv(out / "ground_truth.csv", rec.truth_rows)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    site = load_site(args.scene)
+    label = f"{site.name} {args.mode} seed {args.seed}"
+    rec = run_scene(site, args.mode, args.seed, args.frames,
+                    progress=None if args.quiet else Progress(label))
+    print(metrics_table(rec))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(rec.summary(), indent=2))
+        print(f"metrics: {args.json}")
+    if args.out:
+        write_outputs(rec, Path(args.out))
+        print(f"tracks and ground truth: {args.out}/")
+    if args.plot != "none":
+        from .plots import birds_eye
+        plot = Path(args.plot or (Path(args.out or ".") /
+                                  f"{site.name}_{args.mode}_seed{args.seed}.png"))
+        birds_eye(site, rec.truth_rows, rec.network_rows, plot, label)
+        print(f"bird's-eye view: {plot}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ommatidia",
+        description="Hybrid camera networks: distributed multi-target tracking.")
+    sub = parser.add_subparsers(dest="command")
+    run = sub.add_parser("run", help="run the whole pipeline in one process and score it")
+    run.add_argument("scene", nargs="?", default=DEFAULT_SCENE,
+                     help=f"built-in scene name or site file (default {DEFAULT_SCENE})")
+    run.add_argument("--mode", choices=MODES, default="collaborative")
+    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--frames", type=_positive, default=None,
+                     help="number of frames (default: the site's)")
+    run.add_argument("--json", metavar="PATH", help="write the metrics as JSON")
+    run.add_argument("--out", metavar="DIR",
+                     help="write MOTChallenge boxes per camera and ground-plane CSVs")
+    run.add_argument("--plot", metavar="PATH", default=None,
+                     help="bird's-eye PNG path (default: in --out or the current folder;"
+                          " 'none' to skip)")
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.set_defaults(func=cmd_run)
+    return parser
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        args = parser.parse_args(["run", *(argv if argv is not None else sys.argv[1:])])
+    try:
+        return args.func(args)
+    except SiteError as err:
+        print(f"ommatidia: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("ommatidia: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

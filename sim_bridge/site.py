@@ -1,0 +1,492 @@
+"""Site files: the static description of a simulated scene.
+
+A site is a TOML file (read with :mod:`tomllib`) validated by pydantic models whose
+``extra="forbid"`` setting turns every misspelt key into an error instead of a silently
+ignored default.  Every problem a user can make in a site file surfaces as one
+:class:`SiteError` whose message names the file, the key path and the reason, so a
+user never has to read a traceback from inside pydantic or tomllib.
+
+Sites can inherit: ``base = "street"`` loads the built-in (or relative path) base and
+deep-merges the file's tables over it (lists replace), so the seven built-in sequences
+are a few lines each on top of the two scene files.
+
+Conventions follow :mod:`camera_agent.geometry` (x, y on the ground, z up, metres).
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+from pydantic import (BaseModel, ConfigDict, Field, PrivateAttr, ValidationError,
+                      ValidationInfo, field_validator, model_validator)
+
+from camera_agent.geometry import PinholeCamera
+
+SCENES_DIR = Path(__file__).with_name("scenes")
+BASE_SITES = ("street", "font")
+SEQUENCES = ("street-sparse", "street-medium", "street-busy", "street-crowd",
+             "font-sparse", "font-medium", "font-busy")
+# Cameras and drones may sit outside the walkable bounds (on a facade, a pole, in the
+# air beside the area) but not absurdly far: this catches swapped or mistyped
+# coordinates without constraining real layouts.
+POSE_MARGIN_M = 30.0
+# Edges are checked against the walkable area at this spacing along each segment;
+# far finer than any path width, so a segment that leaves the area is caught.
+EDGE_CHECK_STEP_M = 0.05
+PEDESTRIAN_SOURCES = {"count", "trajectory_file"}
+
+Point2 = tuple[float, float]
+Point3 = tuple[float, float, float]
+PositiveFloat = Annotated[float, Field(gt=0)]
+NonNegativeFloat = Annotated[float, Field(ge=0)]
+Fraction = Annotated[float, Field(ge=0, le=1)]
+
+
+class SiteError(ValueError):
+    """A site file that cannot be used, with a message ``file: key.path: reason``."""
+
+
+class _Strict(BaseModel):
+    """Base for every site table: unknown keys are errors, models are immutable."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Bounds(_Strict):
+    """The scene's axis-aligned extent on the ground plane, metres."""
+
+    x_min: float
+    x_max: float
+    y_min: float
+    y_max: float
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "Bounds":
+        if not (self.x_min < self.x_max and self.y_min < self.y_max):
+            raise ValueError("need x_min < x_max and y_min < y_max")
+        return self
+
+    def as_rect(self) -> tuple[float, float, float, float]:
+        return (self.x_min, self.y_min, self.x_max, self.y_max)
+
+
+class CameraSpec(_Strict):
+    """A static camera: pose (eq. 2 via yaw/pitch) and intrinsics from the field of view."""
+
+    id: Annotated[str, Field(min_length=1)]
+    position: Point3
+    yaw_deg: float = Field(description="optical-axis heading, degrees CCW from world +x")
+    pitch_deg: float = Field(gt=-90, lt=90, description="tilt below the horizon, degrees")
+    width: int = Field(1440, gt=0, description="image width, pixels")
+    height: int = Field(900, gt=0, description="image height, pixels")
+    hfov_deg: float = Field(90.0, gt=0, lt=180, description="horizontal field of view")
+
+    def model(self) -> PinholeCamera:
+        return PinholeCamera.from_fov(self.width, self.height, self.hfov_deg, self.position,
+                                      self.yaw_deg, self.pitch_deg)
+
+
+class DroneSpec(_Strict):
+    """A mobile camera's starting pose (its motion is decided by the drone agent)."""
+
+    id: Annotated[str, Field(min_length=1)]
+    start: Point3
+    yaw_deg: float = 0.0
+
+
+class PedestrianSpec(_Strict):
+    """Who walks in the scene: ``count`` simulated walkers, or a replayed trajectory file.
+
+    Exactly one of ``count`` and ``trajectory_file`` is given.  The body parameters apply
+    to both (a replayed trajectory has no heights or attribute classes of its own).
+    """
+
+    count: Annotated[int, Field(ge=0)] | None = None
+    trajectory_file: str | None = Field(
+        None, description="CSV with header frame,id,x,y at the site's frame rate, path "
+                          "relative to the site file's folder")
+    speed_mean: PositiveFloat = Field(1.3, description="mean desired walking speed, m/s")
+    speed_std: NonNegativeFloat = Field(0.15, description="std of the desired speed, m/s")
+    radius: PositiveFloat = Field(0.3, description="body cylinder radius, m")
+    height_min: PositiveFloat = Field(1.6, description="body heights are uniform in "
+                                                       "[height_min, height_max], m")
+    height_max: PositiveFloat = 1.95
+    classes: Annotated[int, Field(gt=0)] = Field(6, description="number of shirt-logo "
+                                                                "attribute classes")
+
+    @model_validator(mode="after")
+    def _one_source(self, info: ValidationInfo) -> "PedestrianSpec":
+        if (self.count is None) == (self.trajectory_file is None):
+            raise ValueError("give exactly one of 'count' and 'trajectory_file'")
+        if self.height_min > self.height_max:
+            raise ValueError("need height_min <= height_max")
+        if self.trajectory_file is not None:
+            root = Path((info.context or {}).get("root", "."))
+            if not (root / self.trajectory_file).is_file():
+                raise ValueError(f"trajectory_file '{self.trajectory_file}' not found")
+        return self
+
+
+class SensorModel(_Strict):
+    """The synthetic detector that stands in for a CNN person detector plus re-ID network.
+
+    These numbers define how hard the tracking problem is; every built-in site uses the
+    defaults and a site's ``[sensor]`` table may override any of them.
+    """
+
+    p_detect_full: Fraction = Field(
+        0.9, description="detection probability of a fully visible person in range")
+    min_visible_fraction: Annotated[float, Field(ge=0, lt=1)] = Field(
+        0.3, description="detection probability falls linearly from p_detect_full at "
+                         "visible fraction 1 to 0 at this visible fraction")
+    min_box_height_px: NonNegativeFloat = Field(
+        20.0, description="people whose box is shorter than this are never detected")
+    max_range_m: PositiveFloat = Field(
+        50.0, description="people farther than this from the camera centre are never "
+                          "detected (also the evaluation range)")
+    box_noise_frac: NonNegativeFloat = Field(
+        0.05, description="std of each box corner, as a fraction of the box height")
+    false_positive_rate: NonNegativeFloat = Field(
+        0.5, description="Poisson mean of false positives per camera per frame")
+    depth_noise_rel: NonNegativeFloat = Field(
+        0.02, description="depth noise std grows by this much per metre of range")
+    depth_noise_abs: NonNegativeFloat = Field(
+        0.05, description="depth noise std at zero range, m (std = rel*range + abs)")
+    appearance_dim: Annotated[int, Field(ge=16)] = Field(
+        512, description="dimension of the unit appearance feature")
+    appearance_same: Annotated[float, Field(gt=0, lt=1)] = Field(
+        0.75, description="target mean cosine between two views of one person")
+    appearance_other: Annotated[float, Field(ge=0, lt=1)] = Field(
+        0.4, description="target mean cosine between two different people")
+
+    @model_validator(mode="after")
+    def _separable(self) -> "SensorModel":
+        if self.appearance_other >= self.appearance_same:
+            raise ValueError("need appearance_other < appearance_same")
+        return self
+
+
+def _inside_rects(points: np.ndarray, rects: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+    """Whether each point (..., 2) lies in the union of rectangles (k, 4) x0,y0,x1,y1."""
+    p = np.asarray(points, dtype=float)[..., None, :]
+    inside = ((p[..., 0] >= rects[:, 0] - tol) & (p[..., 0] <= rects[:, 2] + tol)
+              & (p[..., 1] >= rects[:, 1] - tol) & (p[..., 1] <= rects[:, 3] + tol))
+    return inside.any(axis=-1)
+
+
+class Site(_Strict):
+    """A validated scene: area, pedestrians' walking graph, cameras, drones, sensor model."""
+
+    name: Annotated[str, Field(min_length=1)]
+    frame_rate_hz: PositiveFloat = 4.0
+    frames: Annotated[int, Field(gt=0)] = 500
+    bounds: Bounds
+    walkable: list[tuple[float, float, float, float]] | None = Field(
+        None, description="rectangles [x_min, y_min, x_max, y_max] whose union people may "
+                          "walk on; defaults to the bounds")
+    waypoints: list[Point2] = Field(default_factory=list)
+    edges: list[tuple[int, int]] = Field(default_factory=list)
+    cameras: list[CameraSpec] = Field(min_length=1)
+    graph: list[tuple[str, str]] = Field(
+        default_factory=list, description="undirected communication edges between cameras")
+    drones: list[DroneSpec] = Field(default_factory=list)
+    pedestrians: PedestrianSpec = PedestrianSpec(count=0)
+    sensor: SensorModel = SensorModel()
+
+    _source: Path | None = PrivateAttr(None)
+
+    # -- field checks that need earlier fields (pydantic validates in declaration order,
+    #    so info.data holds every earlier field that itself validated) ------------------
+    @field_validator("walkable")
+    @classmethod
+    def _walkable_in_bounds(cls, rects, info: ValidationInfo):
+        if rects is None:
+            return rects
+        for i, (x0, y0, x1, y1) in enumerate(rects):
+            if not (x0 < x1 and y0 < y1):
+                raise ValueError(f"rectangle {i} is not [x_min, y_min, x_max, y_max] with "
+                                 "min < max")
+        bounds = info.data.get("bounds")
+        if bounds is not None:
+            r = np.asarray(rects)
+            outside = ((r[:, 0] < bounds.x_min) | (r[:, 1] < bounds.y_min)
+                       | (r[:, 2] > bounds.x_max) | (r[:, 3] > bounds.y_max))
+            if outside.any():
+                raise ValueError(f"rectangle {int(np.argmax(outside))} exceeds the bounds")
+        return rects
+
+    @field_validator("waypoints")
+    @classmethod
+    def _waypoints_walkable(cls, points, info: ValidationInfo):
+        rects = cls._rects_from(info.data)
+        if rects is not None and points:
+            bad = ~_inside_rects(np.asarray(points), rects)
+            if bad.any():
+                raise ValueError(f"waypoint {int(np.argmax(bad))} {points[int(np.argmax(bad))]}"
+                                 " is outside the walkable area")
+        return points
+
+    @field_validator("edges")
+    @classmethod
+    def _edges_walkable(cls, edges, info: ValidationInfo):
+        points = info.data.get("waypoints")
+        rects = cls._rects_from(info.data)
+        if points is None or rects is None or not edges:
+            return edges
+        e = np.asarray(edges)
+        n = len(points)
+        if ((e < 0) | (e >= n)).any():
+            i = int(np.argmax(((e < 0) | (e >= n)).any(axis=1)))
+            raise ValueError(f"edge {i} {list(edges[i])}: waypoint index out of range 0..{n - 1}")
+        if (e[:, 0] == e[:, 1]).any():
+            raise ValueError(f"edge {int(np.argmax(e[:, 0] == e[:, 1]))} is a self loop")
+        p = np.asarray(points, dtype=float)
+        a, b = p[e[:, 0]], p[e[:, 1]]
+        steps = int(np.ceil(np.linalg.norm(b - a, axis=1).max() / EDGE_CHECK_STEP_M)) + 1
+        t = np.linspace(0.0, 1.0, steps)[None, :, None]
+        samples = a[:, None, :] + t * (b - a)[:, None, :]
+        bad = ~_inside_rects(samples, rects).all(axis=1)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise ValueError(f"edge {i} {list(edges[i])} leaves the walkable area")
+        return edges
+
+    @field_validator("cameras")
+    @classmethod
+    def _cameras_placed(cls, cameras, info: ValidationInfo):
+        _check_unique([c.id for c in cameras], "camera")
+        bounds = info.data.get("bounds")
+        if bounds is not None:
+            for i, c in enumerate(cameras):
+                _check_near(c.position, bounds, f"camera {i} ('{c.id}') position")
+        return cameras
+
+    @field_validator("graph")
+    @classmethod
+    def _graph_ids(cls, graph, info: ValidationInfo):
+        cameras = info.data.get("cameras")
+        if cameras is None:
+            return graph
+        ids = {c.id for c in cameras}
+        seen = set()
+        for i, (a, b) in enumerate(graph):
+            for end in (a, b):
+                if end not in ids:
+                    raise ValueError(f"edge {i} names unknown camera id '{end}'")
+            if a == b:
+                raise ValueError(f"edge {i} ('{a}', '{b}') is a self loop")
+            if frozenset((a, b)) in seen:
+                raise ValueError(f"edge {i} ('{a}', '{b}') is listed twice")
+            seen.add(frozenset((a, b)))
+        return graph
+
+    @field_validator("drones")
+    @classmethod
+    def _drones_placed(cls, drones, info: ValidationInfo):
+        camera_ids = [c.id for c in info.data.get("cameras") or []]
+        _check_unique(camera_ids + [d.id for d in drones], "camera/drone")
+        bounds = info.data.get("bounds")
+        if bounds is not None:
+            for i, d in enumerate(drones):
+                _check_near(d.start, bounds, f"drone {i} ('{d.id}') start")
+        return drones
+
+    @field_validator("pedestrians")
+    @classmethod
+    def _walkers_have_graph(cls, spec, info: ValidationInfo):
+        if spec.count and not info.data.get("edges"):
+            raise ValueError("simulated pedestrians need waypoints and edges to walk on")
+        return spec
+
+    @staticmethod
+    def _rects_from(data: dict) -> np.ndarray | None:
+        if "walkable" not in data or "bounds" not in data:
+            return None
+        rects = data["walkable"] or [data["bounds"].as_rect()]
+        return np.asarray(rects, dtype=float)
+
+    # -- derived views ------------------------------------------------------------------
+    @property
+    def source(self) -> Path | None:
+        """The file the site was loaded from (None for a site built in code)."""
+        return self._source
+
+    def walkable_rects(self) -> np.ndarray:
+        """Walkable rectangles (k, 4) x_min, y_min, x_max, y_max (the bounds if unset)."""
+        return np.asarray(self.walkable or [self.bounds.as_rect()], dtype=float)
+
+    def is_walkable(self, points: np.ndarray) -> np.ndarray:
+        """Whether ground points (..., 2) are on the walkable area."""
+        return _inside_rects(points, self.walkable_rects())
+
+    def trajectory_path(self) -> Path | None:
+        """The replayed trajectory CSV, resolved against the site file's folder."""
+        if self.pedestrians.trajectory_file is None:
+            return None
+        root = self._source.parent if self._source is not None else Path(".")
+        return root / self.pedestrians.trajectory_file
+
+    def camera_models(self) -> dict[str, PinholeCamera]:
+        """Static cameras by id, as pinhole models built from the field of view."""
+        return {c.id: c.model() for c in self.cameras}
+
+    def neighbours_of(self, cam_id: str) -> list[str]:
+        """Communication neighbours of a camera in the undirected ``graph``."""
+        if cam_id not in {c.id for c in self.cameras}:
+            raise KeyError(f"unknown camera id '{cam_id}'")
+        return [b if a == cam_id else a for a, b in self.graph if cam_id in (a, b)]
+
+
+def _check_unique(ids: list[str], what: str) -> None:
+    seen: set[str] = set()
+    for i in ids:
+        if i in seen:
+            raise ValueError(f"duplicate {what} id '{i}'")
+        seen.add(i)
+
+
+def _check_near(point: Point3, bounds: Bounds, what: str) -> None:
+    x, y, z = point
+    m = POSE_MARGIN_M
+    if not (bounds.x_min - m <= x <= bounds.x_max + m and bounds.y_min - m <= y <= bounds.y_max + m
+            and 0.0 <= z <= 10 * m):
+        raise ValueError(f"{what} {list(point)} is more than {m:g} m outside the bounds "
+                         "or below the ground")
+
+
+# -- loading ----------------------------------------------------------------------------
+def builtin_sites() -> list[str]:
+    """Names of the built-in sequences (the bases 'street' and 'font' load too)."""
+    return list(SEQUENCES)
+
+
+def _format_loc(loc: tuple) -> str:
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out or "(top level)"
+
+
+def _format_errors(label: str, err: ValidationError) -> str:
+    lines = []
+    for e in err.errors(include_url=False):
+        reason = str(e["ctx"]["error"]) if e["type"] == "value_error" else e["msg"]
+        lines.append(f"{label}: {_format_loc(e['loc'])}: {reason}")
+    return "\n".join(lines)
+
+
+def _resolve(name_or_path: str | Path, relative_to: Path | None) -> tuple[Path, str]:
+    """The file a site reference means and the label used for it in messages."""
+    text = str(name_or_path)
+    if isinstance(name_or_path, str) and text in BASE_SITES + SEQUENCES:
+        return SCENES_DIR / f"{text}.toml", f"{text}.toml"
+    path = Path(text)
+    if relative_to is not None and not path.is_absolute():
+        path = relative_to / path
+    return path, str(path if relative_to is None else Path(text))
+
+
+def _deep_merge(base: dict, over: dict) -> dict:
+    """``over`` merged into ``base``: tables merge key by key, everything else replaces."""
+    out = dict(base)
+    for key, value in over.items():
+        out[key] = (_deep_merge(out[key], value)
+                    if isinstance(value, dict) and isinstance(out.get(key), dict) else value)
+    return out
+
+
+def _read_tree(path: Path, label: str, chain: tuple[Path, ...]) -> dict:
+    """A site file's table with its ``base`` chain merged in, trajectory paths absolute."""
+    if not path.is_file():
+        raise SiteError(f"{label}: file not found")
+    if path.resolve() in chain:
+        raise SiteError(f"{label}: base: inheritance cycle through this file")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise SiteError(f"{label}: invalid TOML: {exc}") from None
+    except UnicodeDecodeError:
+        raise SiteError(f"{label}: not a UTF-8 text file") from None
+    peds = data.get("pedestrians")
+    if isinstance(peds, dict) and isinstance(peds.get("trajectory_file"), str):
+        # Anchor the CSV to the file that names it, so an inherited path still works.
+        peds["trajectory_file"] = str((path.parent / peds["trajectory_file"]).resolve())
+    base = data.pop("base", None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise SiteError(f"{label}: base: should be a site name or a relative path")
+    base_path, base_label = _resolve(base, path.parent)
+    if not base_path.is_file():
+        raise SiteError(f"{label}: base: site '{base}' not found")
+    inherited = _read_tree(base_path, base_label, chain + (path.resolve(),))
+    own_peds, base_peds = data.get("pedestrians"), inherited.get("pedestrians")
+    if isinstance(own_peds, dict) and isinstance(base_peds, dict) and \
+            PEDESTRIAN_SOURCES & own_peds.keys():
+        # Choosing a pedestrian source replaces the base's choice instead of adding to it.
+        inherited["pedestrians"] = {k: v for k, v in base_peds.items()
+                                    if k not in PEDESTRIAN_SOURCES}
+    return _deep_merge(inherited, data)
+
+
+def load_site(name_or_path: str | Path) -> Site:
+    """Load a built-in site by name (see :func:`builtin_sites`) or a site file by path.
+
+    Raises :class:`SiteError` naming file, key path and reason for every problem.
+    """
+    path, label = _resolve(name_or_path, None)
+    data = _read_tree(path, label, ())
+    try:
+        site = Site.model_validate(data, context={"root": path.parent})
+    except ValidationError as exc:
+        raise SiteError(_format_errors(label, exc)) from None
+    site._source = path.resolve()
+    return site
+
+
+# -- coverage ---------------------------------------------------------------------------
+def walkable_samples(site: Site, spacing: float = 0.5) -> np.ndarray:
+    """Ground points (n, 2) on a regular grid of cell centres over the walkable area."""
+    b = site.bounds
+    xs = np.arange(b.x_min + spacing / 2, b.x_max, spacing)
+    ys = np.arange(b.y_min + spacing / 2, b.y_max, spacing)
+    grid = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+    return grid[site.is_walkable(grid)]
+
+
+def camera_sees(camera: PinholeCamera, points: np.ndarray, sensor: SensorModel,
+                person_height: float = 1.7, person_width: float = 0.6) -> np.ndarray:
+    """Whether a person standing at each ground point (n, 2) could be detected by the
+    camera: foot point in the image and in front, within range, box tall enough."""
+    base = np.column_stack([points, np.zeros(len(points))])
+    n = len(points)
+    boxes, depth = camera.cylinder_boxes(base, np.full(n, person_width),
+                                         np.full(n, person_height))
+    with np.errstate(invalid="ignore"):
+        foot_u = 0.5 * (boxes[:, 0] + boxes[:, 2])
+        in_image = ((foot_u >= 0) & (foot_u <= camera.width)
+                    & (boxes[:, 3] >= 0) & (boxes[:, 3] <= camera.height))
+        tall = boxes[:, 3] - boxes[:, 1] >= sensor.min_box_height_px
+    near = camera.distance_to(base) <= sensor.max_range_m
+    return (depth > 0) & in_image & tall & near
+
+
+def coverage(site: Site, spacing: float = 0.5) -> dict[str, Any]:
+    """How much of the walkable area the static cameras watch.
+
+    A grid point counts as covered by a camera when :func:`camera_sees` holds for a
+    1.7 m person there.  Returns the fractions covered by >= 1 and >= 2 cameras
+    (``at_least_1``, ``at_least_2``), each camera's own fraction (``per_camera``) and
+    the number of grid samples (``samples``).  Tracking needs every walkable point seen
+    (no blind strips where identities are lost) and benefits from double coverage.
+    """
+    points = walkable_samples(site, spacing)
+    seen = np.stack([camera_sees(cam, points, site.sensor)
+                     for cam in site.camera_models().values()])
+    count = seen.sum(axis=0)
+    return {"at_least_1": float(np.mean(count >= 1)), "at_least_2": float(np.mean(count >= 2)),
+            "per_camera": {c.id: float(s.mean()) for c, s in zip(site.cameras, seen)},
+            "samples": int(len(points))}

@@ -1,0 +1,328 @@
+"""Pedestrians: social-force walkers on the site's waypoint graph, or a replayed CSV.
+
+Both sources have the same interface: ``step()`` returns the :class:`GroundTruth` of the
+next frame (the first call gives frame 0).  People are vertical cylinders (base centre on
+the ground, radius, height) with an identity and a shirt-logo attribute class.
+
+The walkers follow a social-force model (Helbing & Molnar): each person is driven toward
+the current target at its desired speed, repelled exponentially by other people (more
+strongly by those ahead) and by the border of the walkable area, and integrated with
+fixed substeps between frames.  Everything is vectorized over people, so a 60-person,
+500-frame run costs a fraction of a second.
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.ndimage import distance_transform_edt
+
+from .site import Site, SiteError
+
+# Social-force parameters (accelerations in m/s^2, lengths in m, times in s).  Values are
+# in the range fitted to real crowds by Helbing & Molnar / Moussaid et al.
+RELAXATION_S = 0.5       # time to recover the desired velocity
+PED_STRENGTH = 2.1       # exponential repulsion between people at contact
+PED_RANGE_M = 0.3        # decay length of that repulsion
+BODY_STIFFNESS = 60.0    # extra push per metre of body overlap, prevents interpenetration
+ANISOTROPY = 0.3         # weight of repulsion from people behind (1 ahead)
+WALL_STRENGTH = 5.0      # exponential repulsion from the walkable area's border
+WALL_RANGE_M = 0.2
+MAX_SPEED_FACTOR = 1.3   # speeds are capped at this multiple of the desired speed
+MIN_DESIRED_SPEED = 0.3  # keeps the tails of N(mean, std) from producing standing people
+ARRIVE_RADIUS_M = 0.6    # a target counts as reached within this distance
+TARGET_JITTER_M = 1.0    # targets scatter this far around waypoints so people use the
+                         # whole path width instead of one line
+HEADING_TAU_S = 0.5      # time constant of the heading's smoothing of the velocity
+START_SEPARATION_M = 1.0
+WALL_GRID_M = 0.1        # resolution of the precomputed distance-to-border field
+
+
+@dataclass
+class GroundTruth:
+    """Where everyone is at one frame (the simulator's ground truth)."""
+
+    frame: int
+    time: float
+    ids: np.ndarray         # (m,) int64
+    positions: np.ndarray   # (m, 3) base centres, z = 0
+    velocities: np.ndarray  # (m, 2)
+    headings: np.ndarray    # (m,) radians, CCW from world +x
+    radii: np.ndarray       # (m,)
+    heights: np.ndarray     # (m,)
+    classes: np.ndarray     # (m,) int64 attribute class
+
+
+def _ground(xy: np.ndarray) -> np.ndarray:
+    return np.column_stack([xy, np.zeros(len(xy))])
+
+
+class _BorderField:
+    """Distance to the walkable area's border and its outward-from-wall gradient on a
+    grid, so wall repulsion from an arbitrary union of rectangles is one lookup."""
+
+    def __init__(self, site: Site):
+        b = site.bounds
+        self.origin = np.array([b.x_min, b.y_min]) - WALL_GRID_M
+        nx = int(np.ceil((b.x_max - b.x_min) / WALL_GRID_M)) + 2
+        ny = int(np.ceil((b.y_max - b.y_min) / WALL_GRID_M)) + 2
+        centres = self.origin + WALL_GRID_M * (np.stack(
+            np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij"), axis=-1) + 0.5)
+        walkable = site.is_walkable(centres)
+        walkable[[0, -1], :] = walkable[:, [0, -1]] = False  # the bounds are walls too
+        self.distance = distance_transform_edt(walkable) * WALL_GRID_M
+        gx, gy = np.gradient(self.distance, WALL_GRID_M)
+        norm = np.maximum(np.hypot(gx, gy), 1e-9)
+        self.normal = np.stack([gx / norm, gy / norm], axis=-1)
+        self.shape = np.array([nx, ny])
+
+    def lookup(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        idx = np.clip(((xy - self.origin) / WALL_GRID_M).astype(int), 0, self.shape - 1)
+        return self.distance[idx[:, 0], idx[:, 1]], self.normal[idx[:, 0], idx[:, 1]]
+
+
+class Walkers:
+    """Simulated pedestrians doing random walks on the site's waypoint graph.
+
+    On reaching a waypoint a walker picks a random neighbouring waypoint, avoiding the
+    one it came from when it can; its desired speed is drawn once from
+    N(speed_mean, speed_std).  ``repulsion=False`` switches off person-person forces
+    (a reference for testing collision avoidance).
+    """
+
+    def __init__(self, site: Site, rng: np.random.Generator, substep: float = 0.05,
+                 repulsion: bool = True):
+        spec = site.pedestrians
+        if spec.count is None:
+            raise ValueError("site replays a trajectory file; use TrajectoryReplay")
+        self.site, self.rng, self.repulsion = site, rng, repulsion
+        self.frame_dt = 1.0 / site.frame_rate_hz
+        self.substeps = max(1, int(round(self.frame_dt / substep)))
+        self.dt = self.frame_dt / self.substeps
+        self.rects = site.walkable_rects()
+        self.border = _BorderField(site)
+        self.waypoints = np.asarray(site.waypoints, dtype=float).reshape(-1, 2)
+        self.edges = np.asarray(site.edges, dtype=int).reshape(-1, 2)
+        self.neighbours = self._neighbour_table()
+        n = spec.count
+        self.ids = np.arange(n, dtype=np.int64)
+        self.radii = np.full(n, spec.radius)
+        self.heights = rng.uniform(spec.height_min, spec.height_max, n)
+        self.classes = rng.integers(0, spec.classes, n).astype(np.int64)
+        self.desired_speed = np.maximum(rng.normal(spec.speed_mean, spec.speed_std, n),
+                                        MIN_DESIRED_SPEED)
+        self.pos, self.prev_wp, self.target_wp = self._start_positions(n)
+        self.target = self._jittered(self.target_wp)
+        self.vel = self.desired_speed[:, None] * self._unit(self.target - self.pos)
+        self.smoothed_vel = self.vel.copy()
+        self.frame = 0
+
+    # -- set-up ---------------------------------------------------------------------------
+    def _neighbour_table(self) -> np.ndarray:
+        """(waypoints, max degree) neighbour indices, -1 padded, for vectorized choice."""
+        both = np.concatenate([self.edges, self.edges[:, ::-1]])
+        both = both[np.lexsort((both[:, 1], both[:, 0]))]
+        degree = np.bincount(both[:, 0], minlength=len(self.waypoints))
+        table = np.full((len(self.waypoints), max(int(degree.max()), 1)), -1, dtype=int)
+        slot = np.arange(len(both)) - np.repeat(np.cumsum(degree) - degree, degree)
+        table[both[:, 0], slot] = both[:, 1]
+        return table
+
+    def _start_positions(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Random points on the graph's edges (length-weighted), at least
+        START_SEPARATION_M apart, each heading to a random end of its edge."""
+        a, b = self.waypoints[self.edges[:, 0]], self.waypoints[self.edges[:, 1]]
+        length = np.linalg.norm(b - a, axis=1)
+        m = max(40 * n, 200)
+        edge = self.rng.choice(len(self.edges), size=m, p=length / length.sum())
+        t = self.rng.random(m)[:, None]
+        candidates = a[edge] + t * (b[edge] - a[edge])
+        chosen: list[int] = []
+        for i in range(m):  # greedy thinning; runs once, over candidates
+            if len(chosen) == n:
+                break
+            if not chosen or np.min(np.linalg.norm(candidates[chosen] - candidates[i],
+                                                   axis=1)) >= START_SEPARATION_M:
+                chosen.append(i)
+        if len(chosen) < n:
+            raise SiteError(f"{self.site.name}: pedestrians.count: cannot place {n} people "
+                            f"{START_SEPARATION_M:g} m apart on the waypoint graph")
+        idx = np.asarray(chosen, dtype=int)
+        forward = self.rng.random(n) < 0.5
+        ends = self.edges[edge[idx]]
+        target = np.where(forward, ends[:, 1], ends[:, 0])
+        prev = np.where(forward, ends[:, 0], ends[:, 1])
+        return candidates[idx], prev, target
+
+    # -- helpers --------------------------------------------------------------------------
+    @staticmethod
+    def _unit(v: np.ndarray) -> np.ndarray:
+        return v / np.maximum(np.hypot(v[..., 0], v[..., 1]), 1e-9)[..., None]
+
+    def _jittered(self, wp: np.ndarray) -> np.ndarray:
+        """Target points scattered around waypoints, falling back to the waypoint itself
+        where the scattered point is not walkable."""
+        k = len(wp)
+        r = TARGET_JITTER_M * np.sqrt(self.rng.random(k))
+        a = self.rng.uniform(0, 2 * np.pi, k)
+        point = self.waypoints[wp] + np.column_stack([r * np.cos(a), r * np.sin(a)])
+        ok = self.site.is_walkable(point)
+        return np.where(ok[:, None], point, self.waypoints[wp])
+
+    def _next_waypoints(self, who: np.ndarray) -> None:
+        """Random-walk choice for the walkers ``who`` that reached their targets."""
+        current, prev = self.target_wp[who], self.prev_wp[who]
+        candidates = self.neighbours[current]
+        valid = candidates >= 0
+        onward = valid & (candidates != prev[:, None])
+        allowed = np.where(onward.any(axis=1, keepdims=True), onward, valid)
+        draw = self.rng.random(len(who)) * allowed.sum(axis=1)
+        pick = np.argmax(np.cumsum(allowed, axis=1) > draw[:, None], axis=1)
+        self.prev_wp[who] = current
+        self.target_wp[who] = candidates[np.arange(len(who)), pick]
+        self.target[who] = self._jittered(self.target_wp[who])
+
+    def _acceleration(self) -> np.ndarray:
+        to_target = self.target - self.pos
+        accel = (self.desired_speed[:, None] * self._unit(to_target) - self.vel) / RELAXATION_S
+        wall_dist, wall_normal = self.border.lookup(self.pos)
+        accel += (WALL_STRENGTH * np.exp((self.radii - wall_dist) / WALL_RANGE_M))[:, None] \
+            * wall_normal
+        if self.repulsion and len(self.pos) > 1:
+            # Pairwise terms on (n, n) component arrays; row i collects forces on i.
+            dx = self.pos[:, 0, None] - self.pos[None, :, 0]
+            dy = self.pos[:, 1, None] - self.pos[None, :, 1]
+            dist = np.sqrt(dx * dx + dy * dy)
+            np.fill_diagonal(dist, np.inf)
+            inv = 1.0 / dist
+            gap = self.radii[:, None] + self.radii[None, :] - dist
+            heading = self._unit(self.vel)
+            # cos of the angle between my heading and the direction to the other person
+            ahead = -(dx * heading[:, 0, None] + dy * heading[:, 1, None]) * inv
+            weight = ANISOTROPY + (1 - ANISOTROPY) * 0.5 * (1 + ahead)
+            magnitude = (PED_STRENGTH * weight * np.exp(gap / PED_RANGE_M)
+                         + BODY_STIFFNESS * np.maximum(gap, 0.0)) * inv
+            accel[:, 0] += (magnitude * dx).sum(axis=1)
+            accel[:, 1] += (magnitude * dy).sum(axis=1)
+        return accel
+
+    def _substep(self) -> None:
+        dt = self.dt
+        vel = self.vel + dt * self._acceleration()
+        speed = np.hypot(vel[:, 0], vel[:, 1])
+        cap = MAX_SPEED_FACTOR * self.desired_speed
+        vel *= (np.minimum(speed, cap) / np.maximum(speed, 1e-9))[:, None]
+        # Hard constraint: a move that would leave the walkable area slides along the
+        # border (keep the axis that stays inside) or is cancelled.
+        new = self.pos + dt * vel
+        n = len(new)
+        trial = np.empty((3, n, 2))
+        trial[0], trial[1], trial[2] = new, self.pos, self.pos
+        trial[1, :, 0], trial[2, :, 1] = new[:, 0], new[:, 1]
+        ok, x_only, y_only = self.site.is_walkable(trial)
+        keep_x = ok | x_only
+        keep_y = ok | (~x_only & y_only)
+        vel = vel * np.column_stack([keep_x, keep_y])
+        self.pos = self.pos + dt * vel
+        self.vel = vel
+        self.smoothed_vel += (dt / HEADING_TAU_S) * (vel - self.smoothed_vel)
+        gap = self.target - self.pos
+        arrived = np.flatnonzero(np.hypot(gap[:, 0], gap[:, 1]) < ARRIVE_RADIUS_M)
+        if len(arrived):
+            self._next_waypoints(arrived)
+
+    def step(self) -> GroundTruth:
+        """Ground truth of the next frame; the first call returns the initial state."""
+        if self.frame > 0:
+            for _ in range(self.substeps):
+                self._substep()
+        truth = GroundTruth(
+            frame=self.frame, time=self.frame * self.frame_dt, ids=self.ids.copy(),
+            positions=_ground(self.pos), velocities=self.vel.copy(),
+            headings=np.arctan2(self.smoothed_vel[:, 1], self.smoothed_vel[:, 0]),
+            radii=self.radii.copy(), heights=self.heights.copy(), classes=self.classes.copy())
+        self.frame += 1
+        return truth
+
+
+class TrajectoryReplay:
+    """Pedestrians replayed from a CSV ``frame,id,x,y`` at the site's frame rate.
+
+    Positions are linearly interpolated between the rows of each id (a person exists
+    from its first to its last row), velocities are central differences and headings
+    follow the velocity (held while standing still).  Heights and classes are random
+    by the generator, as the file only has positions.
+    """
+
+    HEADER = ["frame", "id", "x", "y"]
+
+    def __init__(self, site: Site, rng: np.random.Generator):
+        path = site.trajectory_path()
+        if path is None:
+            raise ValueError("site has simulated pedestrians; use Walkers")
+        self.frame_dt = 1.0 / site.frame_rate_hz
+        frames, ids, xy = self._read(path)
+        self.person_ids, col = np.unique(ids, return_inverse=True)
+        n, total = len(self.person_ids), int(frames.max()) + 1
+        self.pos = np.full((total, n, 2), np.nan)
+        self.vel = np.zeros((total, n, 2))
+        self.heading = np.zeros((total, n))
+        grid = np.arange(total)
+        for j in range(n):  # once per person at load time
+            rows = np.flatnonzero(col == j)
+            order = rows[np.argsort(frames[rows])]
+            f, p = frames[order], xy[order]
+            span = grid[f[0]:f[-1] + 1]
+            track = np.column_stack([np.interp(span, f, p[:, 0]), np.interp(span, f, p[:, 1])])
+            self.pos[span, j] = track
+            if len(span) > 1:
+                v = np.gradient(track, axis=0) / self.frame_dt
+                self.vel[span, j] = v
+                moving = np.hypot(v[:, 0], v[:, 1]) > 0.05
+                angle = np.arctan2(v[:, 1], v[:, 0])
+                # hold the last heading while standing (first moving heading before that)
+                last = np.maximum.accumulate(np.where(moving, np.arange(len(span)), -1))
+                first = int(np.argmax(moving)) if moving.any() else 0
+                self.heading[span, j] = angle[np.where(last >= 0, last, first)]
+        spec = site.pedestrians
+        self.radii = np.full(n, spec.radius)
+        self.heights = rng.uniform(spec.height_min, spec.height_max, n)
+        self.classes = rng.integers(0, spec.classes, n).astype(np.int64)
+        self.frame = 0
+
+    def _read(self, path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        with path.open(newline="", encoding="utf-8") as fh:
+            rows = list(csv.reader(fh))
+        if not rows or [c.strip() for c in rows[0]] != self.HEADER:
+            raise SiteError(f"{path}: header should be {','.join(self.HEADER)}")
+        try:
+            table = np.asarray(rows[1:], dtype=float).reshape(-1, 4)
+        except ValueError:
+            raise SiteError(f"{path}: every row needs four numbers frame,id,x,y") from None
+        if len(table) == 0 or (table[:, :2] < 0).any():
+            raise SiteError(f"{path}: needs at least one row, non-negative frames and ids "
+                            "(-1 marks false positives downstream)")
+        return table[:, 0].astype(int), table[:, 1].astype(np.int64), table[:, 2:]
+
+    def step(self) -> GroundTruth:
+        """Ground truth of the next frame (nobody once the file has ended)."""
+        f = self.frame
+        if f < len(self.pos):
+            here = ~np.isnan(self.pos[f, :, 0])
+            xy, vel, heading = self.pos[f, here], self.vel[f, here], self.heading[f, here]
+        else:
+            here = np.zeros(len(self.person_ids), dtype=bool)
+            xy, vel, heading = np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
+        self.frame += 1
+        return GroundTruth(frame=f, time=f * self.frame_dt, ids=self.person_ids[here],
+                           positions=_ground(xy), velocities=vel, headings=heading,
+                           radii=self.radii[here], heights=self.heights[here],
+                           classes=self.classes[here])
+
+
+def make_pedestrians(site: Site, rng: np.random.Generator) -> Walkers | TrajectoryReplay:
+    """The pedestrian source the site asks for."""
+    return TrajectoryReplay(site, rng) if site.pedestrians.trajectory_file else Walkers(site, rng)

@@ -1,0 +1,62 @@
+"""The simulated world: pedestrians plus every static camera's sensor, frame by frame.
+
+A world is fully determined by its seed.  The seed's :class:`numpy.random.SeedSequence`
+gives independent streams to the pedestrians, the appearance model and each camera's
+sensor; a camera's stream is keyed by a hash of its id, so adding, removing or
+reordering cameras changes neither the walkers' paths nor the other cameras' noise.
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections.abc import Iterator
+
+import numpy as np
+
+from camera_agent.geometry import PinholeCamera
+
+from .sensor import AppearanceModel, CameraSensor, SensorFrame
+from .site import Site
+from .walkers import GroundTruth, make_pedestrians
+
+__all__ = ["GroundTruth", "World"]
+
+
+class World:
+    """Steps a site's pedestrians and reports what each static camera detects.
+
+    ``frames`` (default: the site's) is how many frames iteration yields.
+    """
+
+    def __init__(self, site: Site, seed: int, frames: int | None = None):
+        self.site, self.seed = site, seed
+        self.frames = site.frames if frames is None else frames
+        root = np.random.SeedSequence(seed)
+        walkers_seq, appearance_seq, sensors_seq = root.spawn(3)
+        self.pedestrians = make_pedestrians(site, np.random.default_rng(walkers_seq))
+        self.appearance = AppearanceModel(site.sensor, appearance_seq)
+        self.cameras: dict[str, PinholeCamera] = site.camera_models()
+        heights = (site.pedestrians.height_min, site.pedestrians.height_max)
+        self.sensors = {
+            cid: CameraSensor(cid, cam, site.sensor, self.appearance,
+                              self.sensor_rng(sensors_seq, cid), heights)
+            for cid, cam in self.cameras.items()}
+        self.frame = 0
+
+    @staticmethod
+    def sensor_rng(parent: np.random.SeedSequence, camera_id: str) -> np.random.Generator:
+        """A camera's own generator, keyed by its id rather than its list position."""
+        key = zlib.crc32(camera_id.encode("utf-8"))
+        return np.random.default_rng(np.random.SeedSequence(
+            parent.entropy, spawn_key=tuple(parent.spawn_key) + (key,)))
+
+    def step(self) -> tuple[GroundTruth, dict[str, SensorFrame]]:
+        """Advance one frame: the ground truth and every camera's detections."""
+        truth = self.pedestrians.step()
+        self.frame += 1
+        return truth, {cid: s.observe(truth) for cid, s in self.sensors.items()}
+
+    def __iter__(self) -> Iterator[tuple[GroundTruth, dict[str, SensorFrame]]]:
+        """The remaining frames up to ``frames``."""
+        while self.frame < self.frames:
+            yield self.step()

@@ -1,0 +1,94 @@
+"""End to end: the whole pipeline on street-busy against the issue's thresholds, and the
+`ommatidia run` command as a user runs it."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from services.pipeline import run_scene
+from sim_bridge.site import load_site
+
+
+@pytest.fixture(scope="module")
+def street_busy_runs():
+    site = load_site("street-busy")
+    return {mode: run_scene(site, mode, seed=1) for mode in
+            ("collaborative", "single-view", "centralized")}
+
+
+def test_collaborative_clears_image_plane_thresholds(street_busy_runs):
+    median = street_busy_runs["collaborative"].metrics["image_plane"]["median"]
+    assert median["mota"] >= 90.0
+    assert median["idf1"] >= 85.0
+
+
+def test_collaboration_beats_single_view_on_identity(street_busy_runs):
+    collab = street_busy_runs["collaborative"].metrics["image_plane"]["median"]["idf1"]
+    single = street_busy_runs["single-view"].metrics["image_plane"]["median"]["idf1"]
+    assert collab >= single + 10.0
+
+
+def test_distributed_ground_plane_close_to_centralized(street_busy_runs):
+    dist = street_busy_runs["collaborative"].metrics["ground_plane"]
+    cent = street_busy_runs["centralized"].metrics["ground_plane"]
+    assert dist["mota"] >= 0.95 * cent["mota"]
+    assert dist["idf1"] >= 0.95 * cent["idf1"]
+
+
+def test_messages_are_compact(street_busy_runs):
+    # 7 + 7 + 28 float32 values and a few ids per tracker; appearance only when new.
+    assert street_busy_runs["collaborative"].message_bytes["bytes_per_tracker"] < 1000
+
+
+def _ommatidia(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=cwd,
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_cli_run_writes_json_exports_and_plot(tmp_path):
+    out = tmp_path / "out"
+    res = _ommatidia("run", "street-sparse", "--frames", "40", "--seed", "3",
+                     "--json", str(tmp_path / "m.json"), "--out", str(out), cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    assert "median (image)" in res.stdout
+    data = json.loads((tmp_path / "m.json").read_text())
+    assert data["scene"] == "street-sparse" and data["mode"] == "collaborative"
+    assert data["seed"] == 3 and data["frames"] == 40
+    for key in ("mota", "idf1", "motp"):
+        assert key in data["tracking"]["image_plane"]["median"]
+        assert key in data["tracking"]["ground_plane"]
+    assert set(data["tracking"]["image_plane"]["per_camera"]) == {"cam1", "cam2", "cam3"}
+    assert "camera_cycle" in data["timing_ms"]
+    for cam in ("cam1", "cam2", "cam3"):
+        assert (out / f"{cam}_tracks.txt").stat().st_size > 0
+        assert (out / f"{cam}_gt.txt").stat().st_size > 0
+    assert (out / "network_tracks.csv").read_text().startswith("frame,id,x,y")
+    assert (out / "street-sparse_collaborative_seed3.png").stat().st_size > 10_000
+
+
+def test_exported_files_rescore_to_the_same_numbers(tmp_path):
+    from services.metrics import score_mot_files
+    out = tmp_path / "out"
+    res = _ommatidia("run", "street-sparse", "--frames", "60", "--json",
+                     str(tmp_path / "m.json"), "--out", str(out), "--plot", "none",
+                     cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    data = json.loads((tmp_path / "m.json").read_text())
+    ours = data["tracking"]["image_plane"]["per_camera"]["cam2"]
+    again = score_mot_files(out / "cam2_gt.txt", out / "cam2_tracks.txt", iou_threshold=0.3)
+    assert again.mota == pytest.approx(ours["mota"], abs=0.2)
+    assert again.idf1 == pytest.approx(ours["idf1"], abs=0.2)
+
+
+def test_cli_bad_site_file_is_a_clear_error(tmp_path):
+    bad = tmp_path / "mine.toml"
+    bad.write_text('base = "street"\n[[cameras]]\nid = "x"\nposition = [0, 0]\n'
+                   'yaw_deg = 0\npitch_deg = 10\n')
+    res = _ommatidia("run", str(bad), "--frames", "5", cwd=tmp_path)
+    assert res.returncode == 2
+    assert "mine.toml" in res.stderr and "position" in res.stderr
+    assert "Traceback" not in res.stderr
+    res = _ommatidia("run", str(tmp_path / "missing.toml"), cwd=tmp_path)
+    assert res.returncode == 2 and "missing.toml" in res.stderr

@@ -1,0 +1,64 @@
+"""Eq. (1)-(2) and the cylinder/box maps, against hand-worked cases."""
+
+import numpy as np
+import pytest
+
+from camera_agent.geometry import PinholeCamera, rotation_from_yaw_pitch
+from camera_agent.measurement import SensorNoise, boxes_isolated, cylinder_measurements
+
+
+def level_camera(yaw_deg=0.0, pitch_deg=0.0, position=(0.0, 0.0, 0.0)):
+    return PinholeCamera.from_fov(1440, 900, 90.0, position, yaw_deg, pitch_deg)
+
+
+def test_focal_from_field_of_view():
+    assert level_camera().focal == pytest.approx(720.0)
+
+
+def test_rotation_is_proper_and_axes_are_forward_right_down():
+    R = rotation_from_yaw_pitch(np.radians(90), 0.0)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+    np.testing.assert_allclose(R[:, 0], [0, 1, 0], atol=1e-12)   # looks along +y
+    np.testing.assert_allclose(R[:, 1], [1, 0, 0], atol=1e-12)   # right is +x
+    np.testing.assert_allclose(R[:, 2], [0, 0, -1], atol=1e-12)  # down
+
+
+def test_eq1_eq2_hand_worked():
+    # Camera at (1, 2, 5) looking along +x, level.  Pixel (cx + 72, cy + 36) at depth 10:
+    # eq. (1): x_r = 10, y_r = 10/720*72 = 1, z_r = 10/720*36 = 0.5 (right, down);
+    # eq. (2): world = (1 + 10, 2 - 1, 5 - 0.5).
+    cam = level_camera(position=(1.0, 2.0, 5.0))
+    p = cam.backproject(np.array([[720 + 72.0, 450 + 36.0]]), np.array([10.0]))
+    np.testing.assert_allclose(p[0], [11.0, 1.0, 4.5])
+    px, d = cam.project(p)
+    np.testing.assert_allclose(px[0], [792.0, 486.0])
+    assert d[0] == pytest.approx(10.0)
+
+
+def test_boxes_to_cylinders_inverts_cylinder_boxes():
+    cam = PinholeCamera.from_fov(1440, 900, 90.0, (0, 0, 6), 30.0, 15.0)
+    base = np.array([[12.0, 8.0, 0.0], [25.0, 10.0, 0.0]])
+    boxes, depth = cam.cylinder_boxes(base, np.array([0.6, 0.6]), np.array([1.8, 1.6]))
+    cyl = cam.boxes_to_cylinders(boxes, depth)
+    np.testing.assert_allclose(cyl[:, :3], base, atol=1e-9)
+    np.testing.assert_allclose(cyl[:, 3], 0.6, rtol=0.02)
+    np.testing.assert_allclose(cyl[:, 4], [1.8, 1.6], rtol=0.05)
+
+
+def test_measurement_covariance_grows_with_range_along_the_ray():
+    cam = level_camera(position=(0.0, 0.0, 4.0))
+    base = np.array([[10.0, 0.0, 0.0], [40.0, 0.0, 0.0]])
+    boxes, depth = cam.cylinder_boxes(base, np.full(2, 0.6), np.full(2, 1.8))
+    meas = cylinder_measurements(cam, boxes, depth, np.zeros((2, 4)), SensorNoise())
+    var_along = meas.R[:, 0, 0]   # camera looks along +x
+    var_across = meas.R[:, 1, 1]
+    assert var_along[1] > var_along[0]
+    # depth std 0.02 d + 0.05 along the ray
+    assert np.sqrt(var_along) == pytest.approx(0.02 * depth + 0.05)
+    assert (var_along > var_across).all()
+
+
+def test_isolated_boxes():
+    boxes = np.array([[0, 0, 10, 10], [5, 5, 15, 15], [100, 0, 110, 10]], float)
+    np.testing.assert_array_equal(boxes_isolated(boxes), [False, False, True])

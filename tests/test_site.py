@@ -1,0 +1,143 @@
+"""Site files: built-ins load, inheritance merges, and every user error is reported as
+``file: key.path: reason``."""
+
+from pathlib import Path
+
+import pytest
+
+from sim_bridge.site import SensorModel, SiteError, builtin_sites, load_site
+
+
+def write(tmp_path: Path, name: str, text: str) -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def test_every_builtin_loads():
+    names = builtin_sites()
+    assert len(names) == 7
+    expected = {"street-sparse": 5, "street-medium": 10, "street-busy": 15, "street-crowd": 60,
+                "font-sparse": 5, "font-medium": 10, "font-busy": 15}
+    for name in names + ["street", "font"]:
+        site = load_site(name)
+        assert [c.id for c in site.cameras] == ["cam1", "cam2", "cam3"]
+        assert [d.id for d in site.drones] == ["drone1", "drone2"]
+        assert site.source is not None and site.source.suffix == ".toml"
+        assert len(site.camera_models()) == 3
+        if name in expected:
+            assert site.name == name and site.pedestrians.count == expected[name]
+
+
+def test_chain_graph_and_dimensions():
+    street, font = load_site("street"), load_site("font")
+    assert (street.bounds.x_max, street.bounds.y_max) == (97.0, 27.0)
+    assert (font.bounds.x_max, font.bounds.y_max) == (97.0, 50.0)
+    for site in (street, font):
+        assert site.neighbours_of("cam1") == ["cam2"]
+        assert sorted(site.neighbours_of("cam2")) == ["cam1", "cam3"]
+        assert site.neighbours_of("cam3") == ["cam2"]
+        cam = site.camera_models()["cam1"]
+        assert (cam.width, cam.height) == (1440, 900)
+        assert cam.focal == pytest.approx(720.0)
+
+
+def test_base_inheritance_merges_tables_and_replaces_lists(tmp_path):
+    path = write(tmp_path, "mine.toml", """
+base = "street"
+name = "mine"
+graph = [["cam1", "cam3"]]
+[sensor]
+p_detect_full = 0.8
+[pedestrians]
+count = 3
+""")
+    site = load_site(path)
+    street = load_site("street")
+    assert site.name == "mine" and site.pedestrians.count == 3
+    assert site.sensor.p_detect_full == 0.8
+    assert site.sensor.max_range_m == SensorModel().max_range_m
+    assert site.pedestrians.speed_mean == 1.3
+    assert site.graph == [("cam1", "cam3")]
+    assert site.cameras == street.cameras
+    assert site.source == path.resolve()
+
+
+def test_relative_base_and_trajectory_file(tmp_path):
+    sub = tmp_path / "scenes"
+    sub.mkdir()
+    (sub / "walks.csv").write_text("frame,id,x,y\n0,1,10,2\n4,1,14,2\n")
+    write(sub, "parent.toml", 'base = "street"\nname = "parent"\n'
+                              '[pedestrians]\ntrajectory_file = "walks.csv"\n')
+    child = write(tmp_path, "child.toml", 'base = "scenes/parent.toml"\nname = "child"\n')
+    site = load_site(child)
+    assert site.pedestrians.count is None
+    assert site.trajectory_path() == (sub / "walks.csv").resolve()
+
+
+@pytest.mark.parametrize("body, key, reason", [
+    ('[[cameras]]\nid = "a"\nposition = [0, 0, 5]\nyaw_deg = 0\npitch_deg = 10\n'
+     '[[cameras]]\nid = "b"\nposition = [0, 0, 5]\nyaw_deg = 0\npitch_deg = "steep"\n',
+     "cameras[1].pitch_deg", "Input should be a valid number"),
+    ('[sensor]\np_detct_full = 0.5\n', "sensor.p_detct_full", "Extra inputs are not permitted"),
+    ('graph = [["cam1", "cam9"]]\n', "graph", "unknown camera id 'cam9'"),
+    ('graph = [["cam1", "cam1"]]\n', "graph", "self loop"),
+    ('edges = [[0, 7]]\n', "edges", "leaves the walkable area"),
+    ('edges = [[0, 99]]\n', "edges", "out of range"),
+    ('bounds = { x_min = 5.0, x_max = 1.0, y_min = 0.0, y_max = 27.0 }\n', "bounds",
+     "x_min < x_max"),
+    ('[pedestrians]\ntrajectory_file = "nowhere.csv"\n', "pedestrians", "not found"),
+    ('[[drones]]\nid = "cam1"\nstart = [0, 0, 10]\n', "drones", "duplicate"),
+])
+def test_errors_name_file_key_and_reason(tmp_path, body, key, reason):
+    path = write(tmp_path, "bad.toml", 'base = "street"\n' + body)
+    with pytest.raises(SiteError) as info:
+        load_site(path)
+    message = str(info.value)
+    assert message.startswith(f"{path}: {key}")
+    assert reason in message
+
+
+def test_unknown_camera_key_is_caught(tmp_path):
+    path = write(tmp_path, "typo.toml", """
+name = "typo"
+bounds = { x_min = 0.0, x_max = 10.0, y_min = 0.0, y_max = 10.0 }
+[[cameras]]
+id = "a"
+position = [0, 0, 5]
+yaw_deg = 0
+pich_deg = 10
+""")
+    message = str(pytest.raises(SiteError, load_site, path).value)
+    assert f"{path}: cameras[0].pitch_deg: Field required" in message
+    assert f"{path}: cameras[0].pich_deg: Extra inputs are not permitted" in message
+
+
+def test_missing_file_and_bad_toml(tmp_path):
+    missing = tmp_path / "absent.toml"
+    assert str(pytest.raises(SiteError, load_site, missing).value) == f"{missing}: file not found"
+    broken = write(tmp_path, "broken.toml", 'name = "x"\nbounds = {x_min = \n')
+    message = str(pytest.raises(SiteError, load_site, broken).value)
+    assert message.startswith(f"{broken}: invalid TOML:") and "line 2" in message
+    nobase = write(tmp_path, "nobase.toml", 'base = "avenue"\n')
+    assert "base: site 'avenue' not found" in str(pytest.raises(SiteError, load_site, nobase).value)
+
+
+def test_minimal_user_site(tmp_path):
+    path = write(tmp_path, "yard.toml", """
+name = "yard"
+bounds = { x_min = 0.0, x_max = 20.0, y_min = 0.0, y_max = 10.0 }
+waypoints = [[2, 5], [18, 5]]
+edges = [[0, 1]]
+[[cameras]]
+id = "c"
+position = [-1, 5, 4]
+yaw_deg = 0
+pitch_deg = 15
+[pedestrians]
+count = 2
+""")
+    site = load_site(path)
+    assert site.frames == 500 and site.frame_rate_hz == 4.0
+    assert site.walkable_rects().tolist() == [[0.0, 0.0, 20.0, 10.0]]
+    assert site.neighbours_of("c") == [] and site.drones == []
