@@ -28,9 +28,9 @@ from protocol import TrackerMessage
 
 from . import association as lda
 from .geometry import PinholeCamera
-from .kalman import POSITION, STATE_DIM, sum_information
+from .kalman import POSITION, STATE_DIM, VELOCITY, sum_information
 from .measurement import SensorNoise, cylinder_measurements
-from .tracks import Contributions, TrackerConfig, TrackSet
+from .tracks import Contributions, TrackerConfig, TrackSet, global_id_base
 
 #: Prior covariance of a tracker created from a neighbour's (whose P is not sent,
 #: sec. 4.3): a metre on the ground, the usual person-size spread, unknown velocity.
@@ -163,7 +163,7 @@ class CameraTracker:
                 link[j], _ = k, taken.add(k)
         x_c = msg.predictions.astype(float)
         linked = np.flatnonzero(link >= 0)
-        far = np.linalg.norm(t.x[link[linked], POSITION] - x_c[linked, :2], axis=1) > cfg.link_break_m
+        far = np.diagonal(self._state_distance(t.x[link[linked]], x_c[linked])) > cfg.link_break_m
         for j in linked[far]:
             t.lookup[link[j]].pop(sender, None)
             taken.discard(int(link[j]))
@@ -172,7 +172,7 @@ class CameraTracker:
         free_c = np.flatnonzero(link < 0)
         free_l = np.array([k for k in range(len(t)) if k not in taken], dtype=int)
         if len(free_c) and len(free_l):
-            dist = lda.euclidean_xy(t.x[free_l, POSITION], x_c[free_c, :2])
+            dist = self._state_distance(t.x[free_l], x_c[free_c])
             s_d = lda.geometric_similarity(dist, cfg.dtm_gate_m, cfg.dtm_gate_m)
             s_a = self._neighbour_appearance(msg, free_c, free_l)
             cost = lda.association_cost(s_d, s_a, dist < cfg.dtm_gate_m,
@@ -186,6 +186,15 @@ class CameraTracker:
         if len(born):
             link[born] = self._birth_from_neighbour(msg, born)
         return link
+
+    def _state_distance(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """The manager's Euclidean distance (sec. 4.3), in metres, between trackers
+        (n, 7) and (m, 7): ground position plus velocity times ``dtm_velocity_s``.
+        People crossing each other are close in position but not in velocity; without
+        the velocity term their trackers get linked (and their ids merged) as they pass."""
+        pos = lda.euclidean_xy(a[:, POSITION], b[:, POSITION])
+        vel = lda.euclidean_xy(a[:, VELOCITY], b[:, VELOCITY])
+        return np.hypot(pos, self.config.dtm_velocity_s * vel)
 
     def _neighbour_appearance(self, msg: TrackerMessage, cols: np.ndarray,
                               rows: np.ndarray) -> np.ndarray:
@@ -214,9 +223,16 @@ class CameraTracker:
                 gallery[r, :g], valid[r, :g] = feats[:g], True
         P = np.broadcast_to(np.diag(NEIGHBOUR_PRIOR_STD ** 2), (len(born), STATE_DIM, STATE_DIM))
         lookups = [dict(msg.lookup.get(int(msg.ids[j]), {})) for j in born]
+        # An id already held here belongs to another person (see _share_identity):
+        # such a tracker starts an id of its own.
+        clash = np.isin(msg.global_ids[born], t.global_ids)
+        gids = np.where(clash, -1, msg.global_ids[born])
+        births = np.where(clash, t.frame, msg.births[born])
         new = t.add(msg.predictions[born].astype(float), P.copy(), confirmed=True,
-                    global_ids=msg.global_ids[born], births=msg.births[born],
+                    global_ids=gids, births=births,
                     gallery=gallery, gallery_valid=valid, lookups=lookups)
+        own = new[clash]
+        t.global_ids[own] = global_id_base(self.camera_id) + t.ids[own]
         t.misses[new] = msg.misses[born]
         # Announced by the neighbour already; we have nothing of our own to add yet.
         t.appearance_sent[new] = True
@@ -237,6 +253,9 @@ class CameraTracker:
                     lut.setdefault(cam, lid)
         older = (their_birth < t.births[local]) | (
             (their_birth == t.births[local]) & (their_gid < t.global_ids[local]))
+        # Two trackers of one camera are two people: an id another local tracker holds
+        # came through a wrong link (people crossing) and must not spread further.
+        older &= ~np.isin(their_gid, t.global_ids)
         t.global_ids[local[older]] = their_gid[older]
         t.births[local[older]] = their_birth[older]
         t.confirmed[local] = True

@@ -36,6 +36,7 @@ class TrackerConfig:
     lda_geometric_only_gate: float = 3.0  # second pass without appearance (occlusions)
     lda_max_distance_m: float = 4.0   # metres; bounds the gate of very uncertain trackers
     dtm_gate_m: float = 2.0           # tau_dDTM, metres (paper)
+    dtm_velocity_s: float = 1.0       # velocity weight of the manager's distance (s)
     dtm_appearance_gate: float = 1.0  # appearance gate of the manager (paper)
     link_break_m: float = 3.0         # a look-up link whose trackers drift apart is dropped
     gallery_budget: int = 10          # paper

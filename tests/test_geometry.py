@@ -46,17 +46,37 @@ def test_boxes_to_cylinders_inverts_cylinder_boxes():
     np.testing.assert_allclose(cyl[:, 4], [1.8, 1.6], rtol=0.05)
 
 
-def test_measurement_covariance_grows_with_range_along_the_ray():
+def test_measurement_covariance_matches_monte_carlo_propagation():
+    # R must be what eq. (1)-(2) do to the sensor's noise: draw noisy corners and depth,
+    # back-project, and compare the empirical covariance of the foot point with R.
+    rng = np.random.default_rng(0)
+    cam = PinholeCamera.from_fov(1440, 900, 90.0, (0, 0, 6), 20.0, 20.0)
+    noise = SensorNoise()
+    for base in ([12.0, 9.0, 0.0], [30.0, -4.0, 0.0]):
+        box, depth = cam.cylinder_boxes(np.array([base]), np.array([0.6]), np.array([1.8]))
+        meas = cylinder_measurements(cam, box, depth, np.zeros((1, 4)), noise)
+        k = 40000
+        h = box[0, 3] - box[0, 1]
+        boxes = box + noise.box_noise_frac * h * rng.standard_normal((k, 4))
+        rng_m = cam.distance_to(np.array(base))
+        depths = depth + (noise.depth_noise_rel * rng_m + noise.depth_noise_abs) * rng.standard_normal(k)
+        cyl = cam.boxes_to_cylinders(boxes, depths)
+        empirical = np.cov(cyl[:, :3].T)
+        np.testing.assert_allclose(meas.R[0, :3, :3], empirical, rtol=0.1,
+                                   atol=0.05 * np.abs(empirical).max())
+        assert np.allclose(meas.z[0, :3], base, atol=1e-6)
+
+
+def test_measurement_covariance_grows_with_range():
     cam = level_camera(position=(0.0, 0.0, 4.0))
     base = np.array([[10.0, 0.0, 0.0], [40.0, 0.0, 0.0]])
     boxes, depth = cam.cylinder_boxes(base, np.full(2, 0.6), np.full(2, 1.8))
     meas = cylinder_measurements(cam, boxes, depth, np.zeros((2, 4)), SensorNoise())
-    var_along = meas.R[:, 0, 0]   # camera looks along +x
-    var_across = meas.R[:, 1, 1]
-    assert var_along[1] > var_along[0]
-    # depth std 0.02 d + 0.05 along the ray
-    assert np.sqrt(var_along) == pytest.approx(0.02 * depth + 0.05)
-    assert (var_along > var_across).all()
+    # along the viewing ray (+x here) the depth noise grows with range; across it the
+    # pixel noise (a fraction of a box that shrinks with range) stays the same in metres
+    assert meas.R[1, 0, 0] > 5 * meas.R[0, 0, 0]
+    assert meas.R[1, 1, 1] == pytest.approx(meas.R[0, 1, 1])
+    assert meas.R[1, 0, 0] > 10 * meas.R[1, 1, 1]
 
 
 def test_isolated_boxes():
