@@ -49,16 +49,31 @@ class TrackEstimates:
 
 @dataclass
 class Timings:
-    """Accumulated wall time per module (seconds) and how many trackers it handled."""
+    """Accumulated wall time per module (seconds) and how many trackers it handled, so
+    that per-tracker figures compare with the paper's."""
 
     seconds: dict[str, float] = field(default_factory=lambda: defaultdict(float))
     trackers: dict[str, int] = field(default_factory=lambda: defaultdict(int))
-    calls: dict[str, int] = field(default_factory=lambda: defaultdict(int))
 
-    def add(self, name: str, start: float, trackers: int) -> None:
-        self.seconds[name] += _time.perf_counter() - start
-        self.trackers[name] += trackers
-        self.calls[name] += 1
+    def start(self) -> "_Lap":
+        return _Lap(self, _time.perf_counter())
+
+
+@dataclass
+class _Lap:
+    timings: Timings
+    last: float
+    charged: set[str] = field(default_factory=set)
+
+    def lap(self, name: str, trackers: int) -> None:
+        """Charge the time since the previous lap to module ``name``; its trackers count
+        once per cycle however many laps the module has in it."""
+        now = _time.perf_counter()
+        self.timings.seconds[name] += now - self.last
+        if name not in self.charged:
+            self.timings.trackers[name] += trackers
+            self.charged.add(name)
+        self.last = now
 
 
 def _estimates(tracks: TrackSet) -> TrackEstimates:
@@ -85,12 +100,14 @@ class CameraTracker:
     def observe(self, frame: int, time: float, camera: PinholeCamera, boxes: np.ndarray,
                 depth: np.ndarray, features: np.ndarray) -> None:
         """Predict to this frame and associate this camera's detections (sec. 4.2)."""
-        start = _time.perf_counter()
+        timer = self.timings.start()
         self.tracks.predict(frame, time)
+        timer.lap("filter", len(self.tracks))
         meas = cylinder_measurements(camera, boxes, depth, features, self.noise)
         self._own, unmatched = self.tracks.associate(meas)
+        timer.lap("association", len(self.tracks))
         self.tracks.birth_from(meas, unmatched)
-        self.timings.add("association", start, len(self.tracks))
+        timer.lap("manager", len(self.tracks))
 
     def outgoing(self) -> TrackerMessage:
         """The message for the neighbours: confirmed trackers' predictions, this camera's
@@ -113,7 +130,7 @@ class CameraTracker:
     def fuse(self, messages: Iterable[TrackerMessage]) -> None:
         """Distributed tracker manager (sec. 4.3) then the Kalman-consensus update
         (eq. 4-5) with the neighbours' messages of this frame (none: single view)."""
-        start = _time.perf_counter()
+        timer = self.timings.start()
         t = self.tracks
         contributions = self._own
         linked: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
@@ -128,19 +145,19 @@ class CameraTracker:
                 msg.info_matrices[keep].astype(float)))
             self._share_identity(msg, keep, local)
             linked.append((local, msg.predictions[keep].astype(float), msg.misses[keep]))
-        self.timings.add("manager", start, len(t))
-        start = _time.perf_counter()
+        timer.lap("manager", len(t))
         disagreement = np.zeros((len(t), STATE_DIM))
         for local, x_c, _ in linked:
             np.add.at(disagreement, local, x_c - t.x[local])
         t.update(contributions, disagreement)
+        timer.lap("filter", len(t))
         # A tracker stays alive while any neighbour still measures the person: the
         # support travels hop by hop along the graph.
         for local, _, misses in linked:
             np.minimum.at(t.misses, local, misses)
         t.lifecycle()
         self._own = Contributions.empty()
-        self.timings.add("filter", start, len(t))
+        timer.lap("manager", len(t))
 
     # -- the distributed tracker manager ---------------------------------------------
     def _link(self, msg: TrackerMessage) -> np.ndarray:
@@ -284,20 +301,21 @@ class CentralTracker:
              observations: Iterable[tuple[PinholeCamera, np.ndarray, np.ndarray, np.ndarray]]
              ) -> None:
         """One frame: ``observations`` are (camera, boxes, depth, features) per camera."""
-        start = _time.perf_counter()
+        timer = self.timings.start()
         t = self.tracks
         t.predict(frame, time)
+        timer.lap("filter", len(t))
         contributions = Contributions.empty()
         for camera, boxes, depth, features in observations:
             meas = cylinder_measurements(camera, boxes, depth, features, self.noise)
             own, unmatched = t.associate(meas)
             contributions = contributions.concat(own)
             t.birth_from(meas, unmatched)
-        self.timings.add("association", start, len(t))
-        start = _time.perf_counter()
+        timer.lap("association", len(t))
         t.update(contributions)
+        timer.lap("filter", len(t))
         t.lifecycle()
-        self.timings.add("filter", start, len(t))
+        timer.lap("manager", len(t))
 
     def estimates(self) -> TrackEstimates:
         return _estimates(self.tracks)

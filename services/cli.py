@@ -87,6 +87,21 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench(args: argparse.Namespace) -> int:
+    from .benchmark import report
+    print(report(args.scene, args.frames, args.seed))
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from .report import SEQUENCES, main_report
+    scenes = args.scenes.split(",") if args.scenes else SEQUENCES
+    for scene in scenes:
+        load_site(scene)  # fail early, before hours of work, on a bad name
+    print(main_report(args.seeds, args.jobs, args.json, scenes))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ommatidia",
@@ -107,6 +122,19 @@ def build_parser() -> argparse.ArgumentParser:
                           " 'none' to skip)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(func=cmd_run)
+
+    bench = sub.add_parser("bench", help="per-module times next to the paper's, message sizes")
+    bench.add_argument("scene", nargs="?", default=DEFAULT_SCENE)
+    bench.add_argument("--frames", type=_positive, default=None)
+    bench.add_argument("--seed", type=int, default=0)
+    bench.set_defaults(func=cmd_bench)
+
+    rep = sub.add_parser("report", help="all sequences x modes x seeds, mean, as a table")
+    rep.add_argument("--seeds", type=_positive, default=5)
+    rep.add_argument("--jobs", type=_positive, default=2)
+    rep.add_argument("--scenes", help="comma-separated scene names (default: the six)")
+    rep.add_argument("--json", metavar="PATH", help="write every run's metrics as JSON")
+    rep.set_defaults(func=cmd_report)
     return parser
 
 

@@ -1,0 +1,78 @@
+"""`ommatidia bench`: per-module times next to the paper's, and message sizes.
+
+The paper (sec. 6.4, i7-9700) reports local data association 38 ms per tracker, the
+distributed Kalman filter 2 ms per tracker and the tracker manager 1.5 ms.  We time the
+same modules inside a real run (the pipeline's own timers) and print the ratios.  Times
+are wall-clock on a shared machine: read the ratios, not the absolute values.
+"""
+
+from __future__ import annotations
+
+import time
+
+from protocol import as_json_bytes, decode, encode
+from sim_bridge.site import load_site
+
+from .pipeline import run_scene
+
+PAPER_MS = {"association_per_tracker": 38.0, "filter_per_tracker": 2.0,
+            "manager_per_tracker": 1.5}
+
+
+def module_times(scene: str = "street-busy", frames: int | None = None, seed: int = 0) -> dict:
+    """Per-module milliseconds of one collaborative run (pipeline timers)."""
+    rec = run_scene(load_site(scene), "collaborative", seed, frames)
+    return rec.timing_ms
+
+
+def message_sizes(scene: str = "street-busy", frames: int = 40, seed: int = 0) -> dict:
+    """Bytes per tracker of real tracker messages, msgpack vs the same content as JSON,
+    and encode/decode microseconds."""
+    from camera_agent.manager import CameraTracker
+    from sim_bridge.world import World
+    site = load_site(scene)
+    world = World(site, seed, frames)
+    trackers = {c: CameraTracker(c, feature_dim=site.sensor.appearance_dim) for c in world.cameras}
+    packed = json_bytes = count = 0
+    enc_s = dec_s = 0.0
+    n_msgs = 0
+    for _ in range(frames):
+        truth, sensed = world.step()
+        for c, s in sensed.items():
+            trackers[c].observe(truth.frame, truth.time, s.camera, s.boxes, s.depth, s.features)
+        messages = {c: t.outgoing() for c, t in trackers.items()}
+        wire = {}
+        for c, msg in messages.items():
+            t0 = time.perf_counter()
+            wire[c] = encode(msg)
+            t1 = time.perf_counter()
+            decode(wire[c])
+            t2 = time.perf_counter()
+            enc_s, dec_s, n_msgs = enc_s + t1 - t0, dec_s + t2 - t1, n_msgs + 1
+            packed += len(wire[c])
+            json_bytes += len(as_json_bytes(msg))
+            count += len(msg.ids)
+        for c, t in trackers.items():
+            t.fuse([decode(wire[n]) for n in site.neighbours_of(c)])
+    return {"msgpack_bytes_per_tracker": packed / max(count, 1),
+            "json_bytes_per_tracker": json_bytes / max(count, 1),
+            "json_over_msgpack": json_bytes / max(packed, 1),
+            "encode_us": 1e6 * enc_s / max(n_msgs, 1), "decode_us": 1e6 * dec_s / max(n_msgs, 1)}
+
+
+def report(scene: str = "street-busy", frames: int | None = None, seed: int = 0) -> str:
+    t = module_times(scene, frames, seed)
+    lines = [f"module times, {scene} collaborative seed {seed} (ms; paper: i7-9700)",
+             f"{'module':28s} {'ours':>10s} {'paper':>8s} {'paper/ours':>11s}"]
+    for key, paper in PAPER_MS.items():
+        ours = t.get(key, float("nan"))
+        lines.append(f"{key:28s} {ours:10.4f} {paper:8.1f} {paper / ours:10.0f}x")
+    lines.append(f"{'camera_cycle (whole)':28s} {t['camera_cycle']:10.4f}")
+    lines.append(f"{'frame (3 cameras + sim + eval)':28s} {t['per_frame']:10.3f}")
+    m = message_sizes(scene, seed=seed)
+    lines.append("")
+    lines.append(f"message: {m['msgpack_bytes_per_tracker']:.0f} bytes/tracker msgpack, "
+                 f"{m['json_bytes_per_tracker']:.0f} as JSON ({m['json_over_msgpack']:.1f}x); "
+                 f"encode {m['encode_us']:.0f} us, decode {m['decode_us']:.0f} us per message")
+    return "\n".join(lines)
+

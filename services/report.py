@@ -1,0 +1,87 @@
+"""`ommatidia report`: every sequence x mode x seed, averaged, next to the paper.
+
+The paper's Table 2 (its full system, with drones) and Fig. 4 (static collaborative vs
+single view) are what we compare against.  Runs are independent processes' worth of
+work, so they are spread over a process pool.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from sim_bridge.site import load_site
+
+from .pipeline import MODES, run_scene
+
+SEQUENCES = ("street-sparse", "street-medium", "street-busy",
+             "font-sparse", "font-medium", "font-busy")
+
+#: Table 2 of the paper: MOTA, IDF1, MOTP (image plane, median over cameras).
+PAPER_TABLE2 = {
+    "street-sparse": (54.18, 48.34, 61.43), "street-medium": (43.62, 42.57, 60.45),
+    "street-busy": (38.83, 42.52, 60.1), "font-sparse": (38.24, 41.0, 58.1),
+    "font-medium": (47.22, 55.52, 59.0), "font-busy": (40.34, 47.96, 63.63),
+}
+
+
+def _one(job: tuple[str, str, int]) -> dict:
+    scene, mode, seed = job
+    rec = run_scene(load_site(scene), mode, seed)
+    return rec.summary()
+
+
+def run_grid(scenes, modes, seeds, jobs: int = 2, progress=None) -> list[dict]:
+    grid = [(s, m, k) for s in scenes for m in modes for k in seeds]
+    out = []
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        for done, res in enumerate(pool.map(_one, grid), 1):
+            out.append(res)
+            if progress:
+                progress(done, len(grid))
+    return out
+
+
+def summarize(results: list[dict]) -> dict:
+    """Mean over seeds per (scene, mode) of the image-plane median and ground plane."""
+    table: dict = {}
+    for r in results:
+        key = (r["scene"], r["mode"])
+        img = r["tracking"]["image_plane"]["median"]
+        gnd = r["tracking"]["ground_plane"]
+        table.setdefault(key, []).append(
+            [img["mota"], img["idf1"], img["motp"], gnd["mota"], gnd["idf1"], gnd["motp"]])
+    return {k: np.mean(v, axis=0).tolist() + [len(v)] for k, v in table.items()}
+
+
+def markdown(summary: dict) -> str:
+    scenes = sorted({k[0] for k in summary}, key=lambda s: (SEQUENCES + (s,)).index(s))
+    lines = ["| sequence | mode | MOTA | IDF1 | MOTP | ground MOTA | ground IDF1 | paper MOTA / IDF1 / MOTP |",
+             "|---|---|---|---|---|---|---|---|"]
+    for s in scenes:
+        for m in MODES:
+            if (s, m) not in summary:
+                continue
+            v = summary[(s, m)]
+            paper = PAPER_TABLE2.get(s) if m == "collaborative" else None
+            ptxt = " / ".join(f"{x:.1f}" for x in paper) if paper else ""
+            lines.append(f"| {s} | {m} | {v[0]:.1f} | {v[1]:.1f} | {v[2]:.1f} | {v[3]:.1f} | "
+                         f"{v[4]:.1f} | {ptxt} |")
+    return "\n".join(lines)
+
+
+def main_report(seeds: int, jobs: int, json_path: str | None, scenes=SEQUENCES) -> str:
+    from .cli import Progress
+    results = run_grid(scenes, MODES, range(seeds), jobs, Progress("report"))
+    if json_path:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(json.dumps(results, indent=1))
+    return markdown(summarize(results))
+
+
+if __name__ == "__main__":
+    print(main_report(int(sys.argv[1]) if len(sys.argv) > 1 else 5, 2, None))
