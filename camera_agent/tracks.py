@@ -57,10 +57,10 @@ class TrackerConfig:
 
 
 def global_id_base(camera_id: str) -> int:
-    """Global (consensus) ids of trackers born at a camera: a 23-bit hash of the camera
-    id in the high bits and the local id in the low 32, so ids are unique across the
-    network without coordination."""
-    return (zlib.crc32(camera_id.encode()) & 0x7FFFFF) << 32
+    """Global (consensus) ids of trackers born at a camera: a 21-bit hash of the camera
+    id above the 32-bit local id, so ids are unique across the network without
+    coordination and, below 2**53, survive tools that read ids as float64."""
+    return (zlib.crc32(camera_id.encode()) & 0x1FFFFF) << 32
 
 
 @dataclass

@@ -18,8 +18,8 @@ DEFAULT_SCENE = "street-busy"
 class Progress:
     """A one-line progress bar on stderr (only redrawn a few times a second)."""
 
-    def __init__(self, label: str, stream=sys.stderr):
-        self.label, self.stream = label, stream
+    def __init__(self, label: str, unit: str = "frames", stream=sys.stderr):
+        self.label, self.unit, self.stream = label, unit, stream
         self.start = self.last = time.perf_counter()
 
     def __call__(self, done: int, total: int) -> None:
@@ -31,7 +31,7 @@ class Progress:
         filled = int(width * done / max(total, 1))
         rate = done / max(now - self.start, 1e-9)
         self.stream.write(f"\r{self.label} [{'#' * filled}{'.' * (width - filled)}] "
-                          f"{done}/{total} frames  {rate:5.0f} fps")
+                          f"{done}/{total} {self.unit}  {rate:5.1f}/s")
         if done >= total:
             self.stream.write("\n")
         self.stream.flush()

@@ -86,12 +86,13 @@ class RunRecord:
 
 
 def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
-              frames: int | None = None, config: TrackerConfig = TrackerConfig(),
+              frames: int | None = None, config: TrackerConfig | None = None,
               progress: Callable[[int, int], None] | None = None) -> RunRecord:
     """Run one sequence end to end and score it (image plane per camera, ground plane
     for the network)."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    config = config or site.tracker_config()
     world = World(site, seed, frames)
     n_frames = world.frames
     sensor = site.sensor

@@ -37,15 +37,16 @@ def birds_eye(site: Site, truth_rows: list[tuple], track_rows: list[tuple], path
         ax.add_patch(Polygon(np.array(wedge), closed=True, alpha=0.08, color="tab:blue"))
         ax.plot(*cam.position[:2], "s", color="tab:blue")
         ax.annotate(cam_id, cam.position[:2], textcoords="offset points", xytext=(4, 4))
-    for rows, style in ((truth_rows, dict(color="0.55", lw=0.8)), (track_rows, None)):
+    for rows, style in ((truth_rows, dict(color="0.35", lw=2.5, alpha=0.5)), (track_rows, None)):
         if not rows:
             continue
-        arr = np.asarray(rows, dtype=float)
-        ids = arr[:, 1].astype(np.int64)
+        # ids stay integers: consensus ids do not survive a trip through float64
+        ids = np.array([r[1] for r in rows], dtype=np.int64)
+        arr = np.array([(r[0], 0.0, r[2], r[3]) for r in rows], dtype=float)
         cmap = plt.get_cmap("tab20")
         for k, i in enumerate(np.unique(ids)):
             pts = arr[ids == i]
-            kw = style or dict(color=cmap(k % 20), lw=1.4, alpha=0.9)
+            kw = style or dict(color=cmap(k % 20), lw=1.0, alpha=0.95)
             ax.plot(pts[:, 2], pts[:, 3], **kw)
     ax.set_xlim(b.x_min - 5, b.x_max + 5)
     ax.set_ylim(b.y_min - 5, b.y_max + 5)

@@ -76,7 +76,7 @@ def markdown(summary: dict) -> str:
 
 def main_report(seeds: int, jobs: int, json_path: str | None, scenes=SEQUENCES) -> str:
     from .cli import Progress
-    results = run_grid(scenes, MODES, range(seeds), jobs, Progress("report"))
+    results = run_grid(scenes, MODES, range(seeds), jobs, Progress("report", unit="runs"))
     if json_path:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         Path(json_path).write_text(json.dumps(results, indent=1))

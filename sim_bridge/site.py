@@ -15,6 +15,7 @@ Conventions follow :mod:`camera_agent.geometry` (x, y on the ground, z up, metre
 
 from __future__ import annotations
 
+import dataclasses
 import tomllib
 from pathlib import Path
 from typing import Annotated, Any
@@ -24,6 +25,7 @@ from pydantic import (BaseModel, ConfigDict, Field, PrivateAttr, ValidationError
                       ValidationInfo, field_validator, model_validator)
 
 from camera_agent.geometry import PinholeCamera
+from camera_agent.tracks import TrackerConfig, global_id_base
 
 SCENES_DIR = Path(__file__).with_name("scenes")
 BASE_SITES = ("street", "font")
@@ -195,6 +197,9 @@ class Site(_Strict):
     drones: list[DroneSpec] = Field(default_factory=list)
     pedestrians: PedestrianSpec = PedestrianSpec(count=0)
     sensor: SensorModel = SensorModel()
+    tracker: dict[str, float] = Field(
+        default_factory=dict, description="overrides of camera_agent.tracks.TrackerConfig "
+                                          "(gates, lifecycle rules), by field name")
 
     _source: Path | None = PrivateAttr(None)
 
@@ -288,11 +293,28 @@ class Site(_Strict):
     def _drones_placed(cls, drones, info: ValidationInfo):
         camera_ids = [c.id for c in info.data.get("cameras") or []]
         _check_unique(camera_ids + [d.id for d in drones], "camera/drone")
+        _check_id_spaces(camera_ids + [d.id for d in drones])
         bounds = info.data.get("bounds")
         if bounds is not None:
             for i, d in enumerate(drones):
                 _check_near(d.start, bounds, f"drone {i} ('{d.id}') start")
         return drones
+
+    @field_validator("tracker")
+    @classmethod
+    def _tracker_fields(cls, values):
+        known = {f.name: f.type for f in dataclasses.fields(TrackerConfig)}
+        for key, value in values.items():
+            if key not in known:
+                raise ValueError(f"unknown tracker setting '{key}' (known: {', '.join(known)})")
+            if value < 0:
+                raise ValueError(f"tracker setting '{key}' must be >= 0, got {value}")
+        return values
+
+    def tracker_config(self) -> TrackerConfig:
+        """The tracker parameters: defaults with this site's [tracker] overrides."""
+        defaults = TrackerConfig()
+        return TrackerConfig(**{k: type(getattr(defaults, k))(v) for k, v in self.tracker.items()})
 
     @field_validator("pedestrians")
     @classmethod
@@ -346,6 +368,17 @@ def _check_unique(ids: list[str], what: str) -> None:
         if i in seen:
             raise ValueError(f"duplicate {what} id '{i}'")
         seen.add(i)
+
+
+def _check_id_spaces(ids: list[str]) -> None:
+    """Consensus ids are minted from a hash of the agent id (no coordination needed);
+    two agents whose hashes collide would mint the same ids."""
+    seen: dict[int, str] = {}
+    for i in ids:
+        base = global_id_base(i)
+        if base in seen:
+            raise ValueError(f"ids '{seen[base]}' and '{i}' hash alike; rename one")
+        seen[base] = i
 
 
 def _check_near(point: Point3, bounds: Bounds, what: str) -> None:

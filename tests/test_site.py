@@ -88,6 +88,10 @@ def test_relative_base_and_trajectory_file(tmp_path):
      "x_min < x_max"),
     ('[pedestrians]\ntrajectory_file = "nowhere.csv"\n', "pedestrians", "not found"),
     ('[[drones]]\nid = "cam1"\nstart = [0, 0, 10]\n', "drones", "duplicate"),
+    ('[tracker]\nmax_mises = 3\n', "tracker", "unknown tracker setting 'max_mises'"),
+    ('[tracker]\nmax_misses = -3\n', "tracker", "must be >= 0"),
+    ('[[drones]]\nid = "c50"\nstart = [0, 0, 10]\n[[drones]]\nid = "c60200"\nstart = [0, 0, 10]\n',
+     "drones", "hash alike"),
 ])
 def test_errors_name_file_key_and_reason(tmp_path, body, key, reason):
     path = write(tmp_path, "bad.toml", 'base = "street"\n' + body)
@@ -141,3 +145,11 @@ count = 2
     assert site.frames == 500 and site.frame_rate_hz == 4.0
     assert site.walkable_rects().tolist() == [[0.0, 0.0, 20.0, 10.0]]
     assert site.neighbours_of("c") == [] and site.drones == []
+
+
+def test_tracker_overrides(tmp_path):
+    path = write(tmp_path, "t.toml", 'base = "street"\n[tracker]\nmax_misses = 30\nlda_gate = 4.5\n')
+    cfg = load_site(path).tracker_config()
+    assert cfg.max_misses == 30 and isinstance(cfg.max_misses, int)
+    assert cfg.lda_gate == 4.5
+    assert load_site("street").tracker_config().max_misses == 15

@@ -1,0 +1,208 @@
+"""The distributed tracker manager (sec. 4.3) and the lifecycle rules, on small
+hand-made scenes with exact detections."""
+
+import numpy as np
+import pytest
+
+from camera_agent.geometry import PinholeCamera
+from camera_agent.manager import CameraTracker, CentralTracker
+from camera_agent.tracks import TrackerConfig
+from protocol import decode, encode
+
+DT = 0.25
+D = 16
+
+
+def camera(x, y, yaw):
+    return PinholeCamera.from_fov(1440, 900, 90.0, (x, y, 6.0), yaw, 20.0)
+
+
+def features(ids):
+    """One fixed unit appearance per person id (orthogonal: very distinct people)."""
+    f = np.zeros((len(ids), D), np.float32)
+    f[np.arange(len(ids)), np.asarray(ids, dtype=int) % D] = 1.0
+    return f
+
+
+def detections(cam, people):
+    """Exact boxes and depths of the people (ids, xy) that are in front of ``cam``."""
+    ids, xy = people[0], people[1]
+    base = np.column_stack([xy, np.zeros(len(xy))])
+    boxes, depth = cam.cylinder_boxes(base, np.full(len(xy), 0.6), np.full(len(xy), 1.8))
+    seen = (depth > 0) & (boxes[:, 0] > 0) & (boxes[:, 2] < cam.width)
+    return boxes[seen], depth[seen], features(np.asarray(ids)[seen])
+
+
+def nothing():
+    return np.zeros((0, 4)), np.zeros(0), np.zeros((0, D), np.float32)
+
+
+def step(trackers, cams, graph, people, frame):
+    """One frame of the whole network; ``people`` = (ids, xy, cameras that see them)."""
+    for c, tr in trackers.items():
+        seen = detections(cams[c], people) if c in people[2] else nothing()
+        tr.observe(frame, frame * DT, cams[c], *seen)
+    wire = {c: encode(tr.outgoing()) for c, tr in trackers.items()}
+    for c, tr in trackers.items():
+        tr.fuse([decode(wire[n]) for n in graph.get(c, [])])
+
+
+def walk(start, velocity, frame):
+    return np.asarray(start, float) + np.asarray(velocity, float) * frame * DT
+
+
+def make(cam_ids, **config):
+    cfg = TrackerConfig(**config)
+    return {c: CameraTracker(c, cfg, feature_dim=D) for c in cam_ids}
+
+
+def test_two_cameras_link_and_agree_on_one_consensus_id():
+    cams = {"a": camera(0, 0, 0), "b": camera(30, 0, 180)}
+    graph = {"a": ["b"], "b": ["a"]}
+    trackers = make(cams)
+    for k in range(12):
+        people = ([7], walk([15, 1], [0.5, 0.0], k)[None], {"a", "b"})
+        step(trackers, cams, graph, people, k)
+    ea, eb = trackers["a"].estimates(), trackers["b"].estimates()
+    assert len(ea.ids) == len(eb.ids) == 1
+    assert ea.global_ids[0] == eb.global_ids[0]
+    ta, tb = trackers["a"].tracks, trackers["b"].tracks
+    assert ta.lookup[0]["b"] == tb.ids[0] and tb.lookup[0]["a"] == ta.ids[0]
+    np.testing.assert_allclose(ea.x[0, :2], walk([15, 1], [0.5, 0], 11), atol=0.05)
+    np.testing.assert_allclose(ea.x[0, 5:7], [0.5, 0.0], atol=0.1)
+
+
+def test_a_chain_carries_a_person_seen_only_at_its_far_end():
+    cams = {"c1": camera(0, 0, 0), "c2": camera(40, 0, 0), "c3": camera(80, 0, 0)}
+    graph = {"c1": ["c2"], "c2": ["c1", "c3"], "c3": ["c2"]}
+    trackers = make(cams)
+    for k in range(30):
+        people = ([3], walk([95, 2], [0.8, 0.3], k)[None], {"c3"})
+        step(trackers, cams, graph, people, k)
+    truth = walk([95, 2], [0.8, 0.3], 29)
+    gids = set()
+    for c, tr in trackers.items():
+        est = tr.estimates()
+        assert len(est.ids) == 1, c
+        gids.add(int(est.global_ids[0]))
+        # consensus (eq. 5) carries the estimate two hops with little lag
+        assert np.linalg.norm(est.x[0, :2] - truth) < 0.6, c
+    assert len(gids) == 1
+    # c1 learned c3's id for the person through c2's look-up table
+    assert trackers["c1"].tracks.lookup[0]["c3"] == trackers["c3"].tracks.ids[0]
+
+
+def test_appearance_is_sent_once_and_seeds_the_neighbours_gallery():
+    cams = {"a": camera(0, 0, 0), "b": camera(200, 0, 0)}
+    trackers = make(cams)
+    graph = {"b": ["a"]}
+    sent = []
+    for k in range(4):
+        people = ([5], walk([20, 0], [0.3, 0], k)[None], {"a"})
+        for c, tr in trackers.items():
+            tr.observe(k, k * DT, cams[c], *(detections(cams[c], people) if c == "a"
+                                             else nothing()))
+        msg = trackers["a"].outgoing()
+        sent.append(msg)
+        trackers["a"].fuse([])
+        trackers["b"].fuse([decode(encode(msg))])
+    announced = [m for m in sent if m.appearance]
+    assert len(announced) == 1  # confirmed at the second frame, announced then only
+    b = trackers["b"].tracks
+    assert len(b) == 1 and b.gallery_valid[0].any()
+    np.testing.assert_allclose(b.gallery[0][b.gallery_valid[0]][0], features([5])[0])
+
+
+def test_single_false_detection_never_becomes_a_reported_track():
+    cams = {"a": camera(0, 0, 0)}
+    trackers = make(cams)
+    for k in range(6):
+        xy = np.array([[20.0, 3.0]]) if k == 2 else np.zeros((0, 2))
+        step(trackers, cams, {}, ([9] * len(xy), xy, {"a"}), k)
+        assert len(trackers["a"].estimates().ids) == 0
+
+
+def test_lost_track_is_reported_while_coasting_then_deleted():
+    cfg = TrackerConfig()
+    cams = {"a": camera(0, 0, 0)}
+    trackers = make(cams)
+    last_seen = 5
+    for k in range(last_seen + cfg.max_misses + 2):
+        xy = walk([20, 0], [0.4, 0], k)[None] if k <= last_seen else np.zeros((0, 2))
+        step(trackers, cams, {}, ([1] * len(xy), xy, {"a"}), k)
+        est = trackers["a"].estimates()
+        missed = k - last_seen
+        if k < cfg.confirm_hits - 1:
+            assert len(est.ids) == 0, k  # tentative
+        elif missed <= cfg.report_max_misses:
+            assert len(est.ids) == 1, k
+        else:
+            assert len(est.ids) == 0, k
+    assert len(trackers["a"].tracks) == 0
+
+
+def test_duplicates_merge_but_side_by_side_people_do_not():
+    cams = {"a": camera(0, 0, 0)}
+    tr = make(cams)["a"]
+    # Two people walking side by side, 0.7 m apart, same velocity, different looks.
+    for k in range(10):
+        xy = np.stack([walk([20, 0], [0.5, 0], k), walk([20, 0.7], [0.5, 0], k)])
+        boxes, depth, _ = detections(cams["a"], ([1, 2], xy))
+        tr.observe(k, k * DT, cams["a"], boxes, depth, features([1, 2]))
+        tr.fuse([])
+    assert len(tr.estimates().ids) == 2
+    # A second tracker on person 1 (as a neighbour might create) is merged away.
+    t = tr.tracks
+    t.add(t.x[:1].copy(), t.P[:1].copy(), confirmed=True, gallery=t.gallery[:1].copy(),
+          gallery_valid=t.gallery_valid[:1].copy(), lookups=[{"z": 4}])
+    survivor = t.ids[0]
+    t.lifecycle()
+    assert len(t) == 2 and survivor in t.ids
+    assert t.lookup[list(t.ids).index(survivor)]["z"] == 4
+
+
+def test_an_id_held_by_another_local_tracker_is_not_adopted():
+    cams = {"a": camera(0, 0, 0), "b": camera(0, 0, 0)}
+    trackers = make(cams)
+    for k in range(4):
+        xy = np.stack([walk([20, -2], [0.4, 0], k), walk([20, 2], [0.4, 0], k)])
+        for c, tr in trackers.items():
+            boxes, depth, feats = detections(cams[c], ([1, 2], xy))
+            tr.observe(k, k * DT, cams[c], boxes, depth, feats)
+            tr.fuse([])
+    a, b = trackers["a"].tracks, trackers["b"].tracks
+    # b's message claims a's first id for *both* of its trackers' people: a keeps
+    # distinct ids for its two people whatever the neighbour says.
+    msg = trackers["b"].outgoing()
+    forged = msg.model_copy(update={"global_ids": np.full(len(msg.ids), a.global_ids[0]),
+                                    "births": np.zeros(len(msg.ids), dtype=np.int64)})
+    trackers["a"].observe(4, 4 * DT, cams["a"], *detections(cams["a"], ([1, 2], np.stack([
+        walk([20, -2], [0.4, 0], 4), walk([20, 2], [0.4, 0], 4)]))))
+    trackers["a"].fuse([forged])
+    assert len(set(a.global_ids.tolist())) == len(a)
+
+
+def test_centralized_filter_tracks_from_several_cameras_at_once():
+    cams = [camera(0, 0, 0), camera(40, 0, 180)]
+    central = CentralTracker(feature_dim=D)
+    for k in range(10):
+        xy = np.stack([walk([20, -2], [0.4, 0], k), walk([22, 3], [-0.4, 0.2], k)])
+        central.step(k, k * DT, [(c, *detections(c, ([1, 2], xy))) for c in cams])
+    est = central.estimates()
+    assert len(est.ids) == 2
+    truth = np.stack([walk([20, -2], [0.4, 0], 9), walk([22, 3], [-0.4, 0.2], 9)])
+    order = np.argsort(est.x[:, 1])
+    np.testing.assert_allclose(est.x[order, :2], truth, atol=0.05)
+
+
+@pytest.mark.parametrize("n", [0, 1])
+def test_fuse_without_messages_equals_single_view(n):
+    cams = {"a": camera(0, 0, 0)}
+    one, two = make(cams)["a"], make(cams)["a"]
+    for k in range(5):
+        xy = walk([20, 0], [0.4, 0], k)[None]
+        for tr in (one, two):
+            tr.observe(k, k * DT, cams["a"], *detections(cams["a"], ([1], xy)))
+        one.fuse([])
+        two.fuse([two.outgoing().empty("other", k, k * DT)] * n)
+    np.testing.assert_allclose(one.tracks.x, two.tracks.x)
