@@ -70,6 +70,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     label = f"{site.name} {args.mode} seed {args.seed}"
     rec = run_scene(site, args.mode, args.seed, args.frames,
                     progress=None if args.quiet else Progress(label))
+    if rec.interrupted:
+        print(f"interrupted: the scores below cover the first {rec.frames} frames",
+              file=sys.stderr)
     print(metrics_table(rec))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -84,7 +87,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                                   f"{site.name}_{args.mode}_seed{args.seed}.png"))
         birds_eye(site, rec.truth_rows, rec.network_rows, plot, label)
         print(f"bird's-eye view: {plot}")
-    return 0
+    return 130 if rec.interrupted else 0
 
 
 def cmd_bench(args: argparse.Namespace) -> int:

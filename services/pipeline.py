@@ -78,10 +78,12 @@ class RunRecord:
     truth_boxes: dict[str, list[tuple]] = field(default_factory=dict)
     network_rows: list[tuple] = field(default_factory=list)  # (frame, gid, x, y)
     truth_rows: list[tuple] = field(default_factory=list)
+    interrupted: bool = False  # stopped early (Ctrl-C): the scores cover ``frames``
 
     def summary(self) -> dict:
         return {"scene": self.site.name, "mode": self.mode, "seed": self.seed,
-                "frames": self.frames, "tracking": self.metrics,
+                "frames": self.frames, "interrupted": self.interrupted,
+                "tracking": self.metrics,
                 "timing_ms": self.timing_ms, "messages": self.message_bytes}
 
 
@@ -111,44 +113,51 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
     sent_bytes = sent_trackers = 0
     t_sim = t_track = t_eval = 0.0
     wall = time.perf_counter()
-    for k in range(n_frames):
-        t0 = time.perf_counter()
-        truth, sensed = world.step()
-        t1 = time.perf_counter()
-        if mode == "centralized":
-            central.step(truth.frame, truth.time, [
-                (s.camera, s.boxes, s.depth, s.features) for s in sensed.values()])
-            shared = central.estimates()
-            estimates = {c: shared for c in cam_ids}
-            net_ids, net_xy = shared.global_ids, shared.x[:, :2]
-        else:
+    done = 0
+    try:
+        for k in range(n_frames):
+            t0 = time.perf_counter()
+            truth, sensed = world.step()
+            t1 = time.perf_counter()
+            if mode == "centralized":
+                central.step(truth.frame, truth.time, [
+                    (s.camera, s.boxes, s.depth, s.features) for s in sensed.values()])
+                shared = central.estimates()
+                estimates = {c: shared for c in cam_ids}
+                net_ids, net_xy = shared.global_ids, shared.x[:, :2]
+            else:
+                for c in cam_ids:
+                    s = sensed[c]
+                    trackers[c].observe(truth.frame, truth.time, s.camera, s.boxes, s.depth,
+                                        s.features)
+                wire = {c: encode(trackers[c].outgoing()) for c in cam_ids}
+                for c in cam_ids:
+                    inbox = [decode(wire[n]) for n in neighbours[c]]
+                    sent_bytes += sum(len(wire[n]) for n in neighbours[c])
+                    sent_trackers += sum(len(m.ids) for m in inbox)
+                    trackers[c].fuse(inbox)
+                estimates = {c: trackers[c].estimates() for c in cam_ids}
+                net_ids, net_xy = network_tracks(estimates)
+            t2 = time.perf_counter()
             for c in cam_ids:
-                s = sensed[c]
-                trackers[c].observe(truth.frame, truth.time, s.camera, s.boxes, s.depth,
-                                    s.features)
-            wire = {c: encode(trackers[c].outgoing()) for c in cam_ids}
-            for c in cam_ids:
-                inbox = [decode(wire[n]) for n in neighbours[c]]
-                sent_bytes += sum(len(wire[n]) for n in neighbours[c])
-                sent_trackers += sum(len(m.ids) for m in inbox)
-                trackers[c].fuse(inbox)
-            estimates = {c: trackers[c].estimates() for c in cam_ids}
-            net_ids, net_xy = network_tracks(estimates)
-        t2 = time.perf_counter()
-        for c in cam_ids:
-            cam = sensed[c].camera
-            gt_ids, gt_boxes, _ = truth_boxes(cam, truth, sensor.max_range_m)
-            hyp_ids, hyp_boxes = hypothesis_boxes(cam, estimates[c], sensor.max_range_m)
-            image_acc[c].add(gt_ids, gt_boxes, hyp_ids, hyp_boxes)
-            rec.truth_boxes[c].extend((k, int(i), *b) for i, b in zip(gt_ids, gt_boxes))
-            rec.camera_boxes[c].extend((k, int(i), *b) for i, b in zip(hyp_ids, hyp_boxes))
-        ground_acc.add(truth.ids, truth.positions[:, :2], net_ids, net_xy)
-        rec.truth_rows.extend((k, int(i), *p[:2]) for i, p in zip(truth.ids, truth.positions))
-        rec.network_rows.extend((k, int(i), *p) for i, p in zip(net_ids, net_xy))
-        t3 = time.perf_counter()
-        t_sim, t_track, t_eval = t_sim + t1 - t0, t_track + t2 - t1, t_eval + t3 - t2
-        if progress:
-            progress(k + 1, n_frames)
+                cam = sensed[c].camera
+                gt_ids, gt_boxes, _ = truth_boxes(cam, truth, sensor.max_range_m)
+                hyp_ids, hyp_boxes = hypothesis_boxes(cam, estimates[c], sensor.max_range_m)
+                image_acc[c].add(gt_ids, gt_boxes, hyp_ids, hyp_boxes)
+                rec.truth_boxes[c].extend((k, int(i), *b) for i, b in zip(gt_ids, gt_boxes))
+                rec.camera_boxes[c].extend((k, int(i), *b) for i, b in zip(hyp_ids, hyp_boxes))
+            ground_acc.add(truth.ids, truth.positions[:, :2], net_ids, net_xy)
+            rec.truth_rows.extend((k, int(i), *p[:2]) for i, p in zip(truth.ids, truth.positions))
+            rec.network_rows.extend((k, int(i), *p) for i, p in zip(net_ids, net_xy))
+            t3 = time.perf_counter()
+            t_sim, t_track, t_eval = t_sim + t1 - t0, t_track + t2 - t1, t_eval + t3 - t2
+            if progress:
+                progress(k + 1, n_frames)
+            done = k + 1
+    except KeyboardInterrupt:
+        # Ctrl-C ends the run, not the results: everything up to here is scored.
+        rec.interrupted = True
+    rec.frames = n_frames = done
     t4 = time.perf_counter()
     per_camera = {c: acc.score() for c, acc in image_acc.items()}
     ground = ground_acc.score()

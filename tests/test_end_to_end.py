@@ -92,3 +92,21 @@ def test_cli_bad_site_file_is_a_clear_error(tmp_path):
     assert "Traceback" not in res.stderr
     res = _ommatidia("run", str(tmp_path / "missing.toml"), cwd=tmp_path)
     assert res.returncode == 2 and "missing.toml" in res.stderr
+
+
+def test_ctrl_c_keeps_and_scores_what_was_collected(tmp_path):
+    import signal
+    import time
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "run", "street-crowd",
+                             "--json", str(tmp_path / "m.json"), "--plot", "none"],
+                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    time.sleep(5.0)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "Traceback" not in err
+    data = json.loads((tmp_path / "m.json").read_text())
+    assert data["interrupted"] is True
+    assert 0 < data["frames"] < 500
+    assert data["tracking"]["image_plane"]["median"]["mota"] > 0
