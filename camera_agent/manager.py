@@ -30,7 +30,7 @@ from . import association as lda
 from .geometry import PinholeCamera
 from .kalman import POSITION, STATE_DIM, VELOCITY, sum_information
 from .measurement import SensorNoise, cylinder_measurements
-from .tracks import Contributions, TrackerConfig, TrackSet, global_id_base
+from .tracks import Contributions, TrackerConfig, TrackSet
 
 #: Prior covariance of a tracker created from a neighbour's (whose P is not sent,
 #: sec. 4.3): a metre on the ground, the usual person-size spread, unknown velocity.
@@ -173,11 +173,13 @@ class CameraTracker:
         for k, lut in enumerate(t.lookup):
             j = position.get(lut.get(sender, -1))
             if j is not None and link[j] < 0:
-                link[j], _ = k, taken.add(k)
+                link[j] = k
+                taken.add(k)
         for j, nid in enumerate(msg.ids):
             k = local_of.get(msg.lookup.get(int(nid), {}).get(me, -1))
             if link[j] < 0 and k is not None and k not in taken:
-                link[j], _ = k, taken.add(k)
+                link[j] = k
+                taken.add(k)
         x_c = msg.predictions.astype(float)
         linked = np.flatnonzero(link >= 0)
         far = np.diagonal(self._state_distance(t.x[link[linked]], x_c[linked])) > cfg.link_break_m
@@ -185,7 +187,7 @@ class CameraTracker:
             t.lookup[link[j]].pop(sender, None)
             taken.discard(int(link[j]))
             link[j] = -1
-        # 2. Euclidean gate and appearance, Hungarian, for the rest.
+        # 2. Distance gate (position and velocity) and appearance, Hungarian, for the rest.
         free_c = np.flatnonzero(link < 0)
         free_l = np.array([k for k in range(len(t)) if k not in taken], dtype=int)
         if len(free_c) and len(free_l):
@@ -241,15 +243,12 @@ class CameraTracker:
         P = np.broadcast_to(np.diag(NEIGHBOUR_PRIOR_STD ** 2), (len(born), STATE_DIM, STATE_DIM))
         lookups = [dict(msg.lookup.get(int(msg.ids[j]), {})) for j in born]
         # An id already held here belongs to another person (see _share_identity):
-        # such a tracker starts an id of its own.
+        # such a tracker mints an id of its own (-1).
         clash = np.isin(msg.global_ids[born], t.global_ids)
-        gids = np.where(clash, -1, msg.global_ids[born])
-        births = np.where(clash, t.frame, msg.births[born])
         new = t.add(msg.predictions[born].astype(float), P.copy(), confirmed=True,
-                    global_ids=gids, births=births,
+                    global_ids=np.where(clash, -1, msg.global_ids[born]),
+                    births=np.where(clash, t.frame, msg.births[born]),
                     gallery=gallery, gallery_valid=valid, lookups=lookups)
-        own = new[clash]
-        t.global_ids[own] = global_id_base(self.camera_id) + t.ids[own]
         t.misses[new] = msg.misses[born]
         # Announced by the neighbour already; we have nothing of our own to add yet.
         t.appearance_sent[new] = True

@@ -135,8 +135,8 @@ class TrackSet:
             gallery: np.ndarray | None = None, gallery_valid: np.ndarray | None = None,
             last_xy: np.ndarray | None = None, last_time: float = np.nan,
             lookups: list[dict[str, int]] | None = None) -> np.ndarray:
-        """Append trackers; returns their indices.  Unless given, each gets a global id of
-        its own, born now."""
+        """Append trackers; returns their indices.  Unless given (or given as -1), each
+        gets a global id of its own, born now."""
         n = len(x)
         B, D = self.config.gallery_budget, self.feature_dim
         ids = np.arange(self.next_id, self.next_id + n, dtype=np.int64)
@@ -144,8 +144,8 @@ class TrackSet:
         start = len(self)
         new = {
             "ids": ids,
-            "global_ids": global_id_base(self.owner) + ids if global_ids is None
-            else np.asarray(global_ids, dtype=np.int64),
+            "global_ids": self._own_ids(ids) if global_ids is None
+            else np.where(np.asarray(global_ids) < 0, self._own_ids(ids), global_ids),
             "births": np.full(n, self.frame, dtype=np.int64) if births is None
             else np.asarray(births, dtype=np.int64),
             "x": x, "P": P,
@@ -167,6 +167,9 @@ class TrackSet:
             # this tracker's own entry is always itself.
             self.lookup[k][self.owner] = int(self.ids[k])
         return np.arange(start, start + n)
+
+    def _own_ids(self, ids: np.ndarray) -> np.ndarray:
+        return (global_id_base(self.owner) + ids).astype(np.int64)
 
     # -- the cycle -------------------------------------------------------------------
     def predict(self, frame: int, time: float) -> None:

@@ -434,7 +434,10 @@ def _deep_merge(base: dict, over: dict) -> dict:
 def _read_tree(path: Path, label: str, chain: tuple[Path, ...]) -> dict:
     """A site file's table with its ``base`` chain merged in, trajectory paths absolute."""
     if not path.is_file():
-        raise SiteError(f"{label}: file not found")
+        hint = ""
+        if not chain and path.suffix != ".toml":
+            hint = f" (and not a built-in scene: {', '.join(SEQUENCES + BASE_SITES)})"
+        raise SiteError(f"{label}: file not found{hint}")
     if path.resolve() in chain:
         raise SiteError(f"{label}: base: inheritance cycle through this file")
     try:

@@ -1,0 +1,50 @@
+"""The evaluator's view of a run: network tracks and the boxes a camera reports."""
+
+import numpy as np
+import pytest
+
+from camera_agent.geometry import PinholeCamera
+from camera_agent.manager import TrackEstimates
+from services.pipeline import hypothesis_boxes, network_tracks, run_scene
+from sim_bridge.site import load_site
+
+
+def estimates(gids, xy, var):
+    n = len(gids)
+    x = np.zeros((n, 7))
+    x[:, :2] = xy
+    x[:, 3], x[:, 4] = 0.6, 1.8
+    P = np.eye(7) * np.asarray(var, dtype=float).reshape(-1, 1, 1)
+    return TrackEstimates(np.arange(n), np.asarray(gids, dtype=np.int64), x, P)
+
+
+def test_network_tracks_weigh_cameras_by_information():
+    a = estimates([7, 9], [[0.0, 0.0], [10.0, 0.0]], [1.0, 1.0])
+    b = estimates([7], [[3.0, 0.0]], [2.0])  # less certain: counts half as much
+    ids, xy = network_tracks({"a": a, "b": b})
+    assert ids.tolist() == [7, 9]
+    np.testing.assert_allclose(xy, [[1.0, 0.0], [10.0, 0.0]])
+
+
+def test_network_tracks_of_nobody():
+    ids, xy = network_tracks({"a": estimates([], np.zeros((0, 2)), [])})
+    assert len(ids) == 0 and xy.shape == (0, 2)
+
+
+def test_camera_reports_only_boxes_in_view_and_range():
+    cam = PinholeCamera.from_fov(1440, 900, 90.0, (0, 0, 6), 0.0, 15.0)
+    est = estimates([1, 2, 3, 4], [[20.0, 0.0], [60.0, 0.0], [-10.0, 0.0], [20.0, 40.0]],
+                    [0.1] * 4)
+    ids, boxes = hypothesis_boxes(cam, est, max_range=50.0)
+    # 60 m is beyond range, -10 m is behind the camera, (20, 40) is outside the view
+    assert ids.tolist() == [0]
+    assert boxes.shape == (1, 4)
+
+
+def test_same_seed_same_numbers_and_modes_are_checked():
+    site = load_site("street-sparse")
+    one = run_scene(site, "collaborative", seed=5, frames=30).metrics
+    two = run_scene(site, "collaborative", seed=5, frames=30).metrics
+    assert one == two
+    with pytest.raises(ValueError, match="mode must be one of"):
+        run_scene(site, "solo", seed=0, frames=1)
