@@ -55,9 +55,15 @@ def appearance_similarity(features: np.ndarray, gallery: np.ndarray, valid: np.n
 
 
 def association_cost(s_d: np.ndarray, s_a: np.ndarray, geometric_ok: np.ndarray,
-                     appearance_gate: float) -> np.ndarray:
-    """Sec. 4.2: the cost is the product s_d * s_a, admissible only inside both gates."""
-    ok = geometric_ok & (s_a < appearance_gate)
+                     appearance_gate: float, has_appearance: np.ndarray | bool = True
+                     ) -> np.ndarray:
+    """Sec. 4.2: the cost is the product s_d * s_a, admissible only inside both gates.
+
+    Pairs without appearance evidence (``has_appearance`` False, e.g. a tracker created
+    from a neighbour's that came without a gallery) are judged on geometry alone: the
+    appearance gate cannot refuse what it cannot see, and s_a = 1 still ranks them
+    behind pairs whose appearance agrees."""
+    ok = geometric_ok & ((s_a < appearance_gate) | ~np.asarray(has_appearance, dtype=bool))
     return np.where(ok, s_d * s_a, FORBIDDEN)
 
 

@@ -22,12 +22,18 @@ from .measurement import Measurements, full_measurement
 @dataclass(frozen=True)
 class TrackerConfig:
     """Tracker parameters.  Defaults follow the paper's sec. 6.4 where its units are
-    usable, and the predecessor tracker (NOTES.md) for the lifecycle.
+    usable (tau_aLDA, tau_dDTM, the DTM appearance gate, the gallery of 10) and the
+    predecessor tracker (NOTES.md) for births after 2 associations; the rest were chosen
+    by measurement on the street sequences (``ommatidia report``).
 
     The paper's tau_dLDA = 1 and alpha = 700 belong to a distance scale it does not
-    state; we gate the Mahalanobis distance in standard deviations instead (3 sigma,
-    about 99 % of true pairs for 2 dof) and take alpha = the gate, so s_d spans [0, 1)
-    inside the gate like s_a does and the product cost weighs both cues alike.
+    state; we gate the Mahalanobis distance in standard deviations instead and take
+    alpha = the gate, so s_d spans [0, 1) inside the gate like s_a does and the product
+    cost weighs both cues alike.  At 3 sigma (99 % of true pairs for 2 dof) turning
+    pedestrians fell out of the gate often enough to fragment tracks; 5 sigma with a
+    metric cap keeps them.  Deaths after 30 frames rather than the predecessor's 15:
+    groups of walkers hide a person from every camera for several seconds, and the
+    appearance gate keeps a long-lost tracker from taking someone else on its return.
     """
 
     lda_gate: float = 5.0             # tau_dLDA, Mahalanobis distance in std units
@@ -43,7 +49,7 @@ class TrackerConfig:
     gallery_every: int = 2            # a new gallery feature every N associations
     confirm_hits: int = 2             # births after 2 detections (predecessor code)
     tentative_max_misses: int = 0     # a tentative tracker missed once is dropped
-    max_misses: int = 15              # deaths after 15 frames lost (predecessor code)
+    max_misses: int = 30              # deaths after 30 frames (7.5 s) without information
     report_max_misses: int = 8        # trackers coasting longer are not reported
     accel_std: float = 1.0            # m/s^2, pedestrians turning and avoiding
     shape_std: float = 0.01           # m per frame on z, w, h
@@ -103,6 +109,7 @@ class TrackSet:
     gallery_valid: np.ndarray | None = None  # (n, B) bool
     gallery_scores: np.ndarray | None = None  # (n, B)
     gallery_assoc: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    gallery_own: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     appearance_sent: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     lookup: list[dict[str, int]] = field(default_factory=list)
     time: float | None = None
@@ -121,7 +128,7 @@ class TrackSet:
 
     _PER_TRACK = ("ids", "global_ids", "births", "x", "P", "hits", "misses", "confirmed",
                   "last_xy", "last_time", "gallery", "gallery_valid", "gallery_scores",
-                  "gallery_assoc", "appearance_sent")
+                  "gallery_assoc", "gallery_own", "appearance_sent")
 
     # -- membership ------------------------------------------------------------------
     def keep(self, mask: np.ndarray) -> None:
@@ -157,6 +164,7 @@ class TrackSet:
             "gallery_valid": np.zeros((n, B), bool) if gallery_valid is None else gallery_valid,
             "gallery_scores": np.zeros((n, B)),
             "gallery_assoc": np.zeros(n, dtype=np.int64),
+            "gallery_own": np.zeros(n, dtype=bool),
             "appearance_sent": np.zeros(n, dtype=bool),
         }
         for name in self._PER_TRACK:
@@ -213,12 +221,19 @@ class TrackSet:
         d_m = np.where(near, d_m, np.inf)
         s_d = lda.geometric_similarity(d_m, cfg.lda_alpha, cfg.lda_gate)
         s_a = lda.appearance_similarity(meas.features, self.gallery, self.gallery_valid)
-        cost = lda.association_cost(s_d, s_a, d_m < cfg.lda_gate, cfg.lda_appearance_gate)
-        # Occlusion mixes a detection's appearance with its occluder's, which can push
-        # a true pair past the appearance gate; a second pass on geometry alone (tighter
-        # gate) gives such detections to confirmed trackers that found nothing, rather
-        # than letting them start a duplicate.
-        geometric = np.where(d_m < cfg.lda_geometric_only_gate, s_d, lda.FORBIDDEN)
+        cost = lda.association_cost(s_d, s_a, d_m < cfg.lda_gate, cfg.lda_appearance_gate,
+                                    self.gallery_valid.any(axis=1)[:, None])
+        # A second pass on geometry alone (tighter gate) gives confirmed trackers that
+        # found nothing the detections the appearance gate refused for a reason other
+        # than a different person, rather than letting them start a duplicate: an
+        # overlapped box (occlusion mixes its appearance with the occluder's), a
+        # tracker followed without a gap (the person turned: another view of them), or
+        # one whose gallery came from a neighbour.  An isolated detection against the
+        # own views of a tracker that lost its person is not overruled: that is how a
+        # lost person's tracker would hijack whoever walks past.
+        blind = (~meas.isolated[None, :] | ~self.gallery_own[:, None]
+                 | (self.misses <= 1)[:, None])
+        geometric = np.where((d_m < cfg.lda_geometric_only_gate) & blind, s_d, lda.FORBIDDEN)
         rows_all, cols_all = [], []
         free = np.ones(m, dtype=bool)
         taken = np.zeros(len(self), dtype=bool)
@@ -272,8 +287,8 @@ class TrackSet:
         self.add_features(rows[due], feats[due])
 
     def add_features(self, rows: np.ndarray, feats: np.ndarray) -> None:
-        """Put features into galleries: an empty slot if any, else in place of the
-        lowest-scored component (sec. 4.2)."""
+        """Put this camera's own features into galleries: an empty slot if any, else in
+        place of the lowest-scored component (sec. 4.2)."""
         if len(rows) == 0:
             return
         valid = self.gallery_valid[rows]
@@ -283,6 +298,7 @@ class TrackSet:
         self.gallery[rows, slot] = feats
         self.gallery_valid[rows, slot] = True
         self.gallery_scores[rows, slot] = 0.0
+        self.gallery_own[rows] = True
 
     def birth_from(self, meas: Measurements, idx: np.ndarray) -> np.ndarray:
         """New tentative trackers from unmatched measurements (velocity unknown)."""

@@ -42,6 +42,9 @@ def test_cost_is_product_inside_gates_and_assignment_skips_forbidden():
     rows, cols = lda.assign(cost)
     # 0-0 and 1-0 compete; 1-1 is forbidden so only one pair survives.
     assert list(zip(rows, cols)) == [(0, 0)] or list(zip(rows, cols)) == [(1, 0)]
+    # without appearance evidence only geometry decides
+    blind = lda.association_cost(s_d, s_a, ok, 0.55, has_appearance=np.array([[True], [False]]))
+    np.testing.assert_allclose(blind[1, 1], 0.3 * 0.6)
     rows, cols = lda.assign(np.array([[0.1, 0.2], [0.05, 0.9]]))
     assert list(zip(rows, cols)) == [(0, 1), (1, 0)]
 

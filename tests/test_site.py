@@ -148,8 +148,8 @@ count = 2
 
 
 def test_tracker_overrides(tmp_path):
-    path = write(tmp_path, "t.toml", 'base = "street"\n[tracker]\nmax_misses = 30\nlda_gate = 4.5\n')
+    path = write(tmp_path, "t.toml", 'base = "street"\n[tracker]\nmax_misses = 12\nlda_gate = 4.5\n')
     cfg = load_site(path).tracker_config()
-    assert cfg.max_misses == 30 and isinstance(cfg.max_misses, int)
+    assert cfg.max_misses == 12 and isinstance(cfg.max_misses, int)
     assert cfg.lda_gate == 4.5
-    assert load_site("street").tracker_config().max_misses == 15
+    assert load_site("street").tracker_config().max_misses == 30
