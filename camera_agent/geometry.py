@@ -119,8 +119,3 @@ class PinholeCamera:
         """Range (...) in metres from the camera centre to world points (..., 3): the
         quantity the 50 m detection and evaluation limits refer to."""
         return np.linalg.norm(np.asarray(points_world, dtype=float) - self.position, axis=-1)
-
-    def ray_directions(self, points_world: np.ndarray) -> np.ndarray:
-        """Unit ground-plane (x, y) directions (n, 2) from the camera to world points."""
-        delta = np.asarray(points_world, dtype=float)[..., :2] - self.position[:2]
-        return delta / np.maximum(np.linalg.norm(delta, axis=-1, keepdims=True), 1e-9)

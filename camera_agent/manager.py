@@ -76,6 +76,11 @@ class _Lap:
         self.last = now
 
 
+def _held(ids: np.ndarray, pool: np.ndarray) -> np.ndarray:
+    """Which ``ids`` occur in ``pool`` (np.isin, without its sort: a few dozen ids)."""
+    return (ids[:, None] == pool[None, :]).any(axis=1)
+
+
 def _estimates(tracks: TrackSet) -> TrackEstimates:
     idx = tracks.reportable()
     return TrackEstimates(tracks.ids[idx].copy(), tracks.global_ids[idx].copy(),
@@ -189,7 +194,9 @@ class CameraTracker:
             link[j] = -1
         # 2. Distance gate (position and velocity) and appearance, Hungarian, for the rest.
         free_c = np.flatnonzero(link < 0)
-        free_l = np.array([k for k in range(len(t)) if k not in taken], dtype=int)
+        free = np.ones(len(t), dtype=bool)
+        free[list(taken)] = False
+        free_l = np.flatnonzero(free)
         if len(free_c) and len(free_l):
             dist = self._state_distance(t.x[free_l], x_c[free_c])
             s_d = lda.geometric_similarity(dist, cfg.dtm_gate_m, cfg.dtm_gate_m)
@@ -244,7 +251,7 @@ class CameraTracker:
         lookups = [dict(msg.lookup.get(int(msg.ids[j]), {})) for j in born]
         # An id already held here belongs to another person (see _share_identity):
         # such a tracker mints an id of its own (-1).
-        clash = np.isin(msg.global_ids[born], t.global_ids)
+        clash = _held(msg.global_ids[born], t.global_ids)
         new = t.add(msg.predictions[born].astype(float), P.copy(), confirmed=True,
                     global_ids=np.where(clash, -1, msg.global_ids[born]),
                     births=np.where(clash, t.frame, msg.births[born]),
@@ -271,7 +278,7 @@ class CameraTracker:
             (their_birth == t.births[local]) & (their_gid < t.global_ids[local]))
         # Two trackers of one camera are two people: an id another local tracker holds
         # came through a wrong link (people crossing) and must not spread further.
-        older &= ~np.isin(their_gid, t.global_ids)
+        older &= ~_held(their_gid, t.global_ids)
         t.global_ids[local[older]] = their_gid[older]
         t.births[local[older]] = their_birth[older]
         t.confirmed[local] = True

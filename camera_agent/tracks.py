@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import association as lda
-from .kalman import (POSITION, STATE_DIM, information_from_precision,
+from .kalman import (POSITION, STATE_DIM, VELOCITY, information_from_precision,
                      kalman_consensus_update, predict, process_noise, sum_information,
                      transition_matrix)
 from .measurement import Measurements, full_measurement
@@ -353,13 +353,17 @@ class TrackSet:
         idx = np.flatnonzero(self.confirmed)
         if len(idx) < 2:
             return drop
+        # Cheap tests first (velocity, a generous metric bound), Mahalanobis on the rest.
         xy, cov = self.x[idx, POSITION], self.P[idx, POSITION, POSITION]
-        d = lda.mahalanobis_xy(xy, cov, xy, cov)
-        dv = np.linalg.norm(self.x[idx, None, 5:7] - self.x[None, idx, 5:7], axis=-1)
-        pair = (d < cfg.merge_gate) & (dv < cfg.merge_velocity)
-        pair &= np.triu(np.ones_like(pair), k=1)
-        for a, b in zip(*np.nonzero(pair)):
-            if not self._look_alike(idx[a], idx[b], d[a, b]):
+        dv = lda.euclidean_xy(self.x[idx, VELOCITY], self.x[idx, VELOCITY])
+        near = (dv < cfg.merge_velocity) & (lda.euclidean_xy(xy, xy) < cfg.lda_max_distance_m)
+        a_all, b_all = np.nonzero(np.triu(near, k=1))
+        diff = xy[b_all] - xy[a_all]
+        joint = cov[a_all] + cov[b_all]
+        d = np.sqrt(np.einsum("ki,ki->k", diff, np.linalg.solve(joint, diff[..., None])[..., 0]))
+        for a, b, dist in zip(a_all[d < cfg.merge_gate], b_all[d < cfg.merge_gate],
+                              d[d < cfg.merge_gate]):
+            if not self._look_alike(idx[a], idx[b], dist):
                 continue
             keep, go = (idx[a], idx[b]) if self.ids[idx[a]] < self.ids[idx[b]] else (idx[b], idx[a])
             if drop[keep] or drop[go]:
