@@ -10,57 +10,19 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Callable
 
-import numpy as np
 
-from camera_agent.geometry import PinholeCamera
-from camera_agent.manager import CameraTracker, CentralTracker, TrackEstimates
+from camera_agent.manager import CameraTracker, CentralTracker
 from camera_agent.measurement import SensorNoise
 from camera_agent.tracks import TrackerConfig
 from protocol import decode, encode
-from sim_bridge.sensor import truth_boxes
 from sim_bridge.site import Site
 from sim_bridge.world import World
 
-from .metrics import GroundPlaneAccumulator, ImagePlaneAccumulator, median_score
+from .evaluator import Evaluator
 
 MODES = ("collaborative", "single-view", "centralized")
-
-
-def hypothesis_boxes(camera: PinholeCamera, est: TrackEstimates, max_range: float
-                     ) -> tuple[np.ndarray, np.ndarray]:
-    """A tracker's cylinders as boxes in ``camera``'s image (sec. 6.2): those in front of
-    the camera, at an estimated range within ``max_range`` and at least partly inside
-    the image.  Returns (local ids, boxes)."""
-    if len(est.ids) == 0:
-        return est.ids, np.zeros((0, 4))
-    boxes, depth = camera.cylinder_boxes(est.x[:, :3], est.x[:, 3], est.x[:, 4])
-    rng = camera.distance_to(est.x[:, :3])
-    inside = ((depth > 0) & (rng <= max_range) & np.isfinite(boxes).all(axis=1)
-              & (boxes[:, 2] > 0) & (boxes[:, 0] < camera.width)
-              & (boxes[:, 3] > 0) & (boxes[:, 1] < camera.height))
-    return est.ids[inside], boxes[inside]
-
-
-def network_tracks(estimates: dict[str, TrackEstimates]) -> tuple[np.ndarray, np.ndarray]:
-    """The network's ground-plane tracks: every camera's reported trackers grouped by
-    consensus id, each group's position the information-weighted mean of its members
-    (sum P^-1)^-1 sum P^-1 x, so a camera that only coasts on a person counts little."""
-    if not estimates:
-        return np.zeros(0, dtype=np.int64), np.zeros((0, 2))
-    gids = np.concatenate([e.global_ids for e in estimates.values()])
-    if len(gids) == 0:
-        return gids, np.zeros((0, 2))
-    xy = np.concatenate([e.x[:, :2] for e in estimates.values()])
-    info = np.linalg.inv(np.concatenate([e.P[:, :2, :2] for e in estimates.values()]))
-    uniq, inverse = np.unique(gids, return_inverse=True)
-    info_sum = np.zeros((len(uniq), 2, 2))
-    vec_sum = np.zeros((len(uniq), 2))
-    np.add.at(info_sum, inverse, info)
-    np.add.at(vec_sum, inverse, np.einsum("nij,nj->ni", info, xy))
-    return uniq, np.linalg.solve(info_sum, vec_sum[..., None])[..., 0]
 
 
 @dataclass
@@ -106,10 +68,8 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
     else:
         trackers = {c: CameraTracker(c, config, noise, dim) for c in cam_ids}
     neighbours = {c: site.neighbours_of(c) if mode == "collaborative" else [] for c in cam_ids}
-    image_acc = {c: ImagePlaneAccumulator(0.3) for c in cam_ids}
-    ground_acc = GroundPlaneAccumulator(1.0)
-    rec = RunRecord(site, mode, seed, n_frames, {}, {}, {},
-                    camera_boxes={c: [] for c in cam_ids}, truth_boxes={c: [] for c in cam_ids})
+    evaluator = Evaluator(site, cam_ids)
+    rec = RunRecord(site, mode, seed, n_frames, {}, {}, {})
     sent_bytes = sent_trackers = 0
     t_sim = t_track = t_eval = 0.0
     wall = time.perf_counter()
@@ -124,7 +84,7 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
                     (s.camera, s.boxes, s.depth, s.features) for s in sensed.values()])
                 shared = central.estimates()
                 estimates = {c: shared for c in cam_ids}
-                net_ids, net_xy = shared.global_ids, shared.x[:, :2]
+                network = (shared.global_ids, shared.x[:, :2])
             else:
                 for c in cam_ids:
                     s = sensed[c]
@@ -137,18 +97,9 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
                     sent_trackers += sum(len(m.ids) for m in inbox)
                     trackers[c].fuse(inbox)
                 estimates = {c: trackers[c].estimates() for c in cam_ids}
-                net_ids, net_xy = network_tracks(estimates)
+                network = None
             t2 = time.perf_counter()
-            for c in cam_ids:
-                cam = sensed[c].camera
-                gt_ids, gt_boxes, _ = truth_boxes(cam, truth, sensor.max_range_m)
-                hyp_ids, hyp_boxes = hypothesis_boxes(cam, estimates[c], sensor.max_range_m)
-                image_acc[c].add(gt_ids, gt_boxes, hyp_ids, hyp_boxes)
-                rec.truth_boxes[c].extend((k, int(i), *b) for i, b in zip(gt_ids, gt_boxes))
-                rec.camera_boxes[c].extend((k, int(i), *b) for i, b in zip(hyp_ids, hyp_boxes))
-            ground_acc.add(truth.ids, truth.positions[:, :2], net_ids, net_xy)
-            rec.truth_rows.extend((k, int(i), *p[:2]) for i, p in zip(truth.ids, truth.positions))
-            rec.network_rows.extend((k, int(i), *p) for i, p in zip(net_ids, net_xy))
+            evaluator.add(k, truth, {c: sensed[c].camera for c in cam_ids}, estimates, network)
             t3 = time.perf_counter()
             t_sim, t_track, t_eval = t_sim + t1 - t0, t_track + t2 - t1, t_eval + t3 - t2
             if progress:
@@ -159,14 +110,10 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
         rec.interrupted = True
     rec.frames = n_frames = done
     t4 = time.perf_counter()
-    per_camera = {c: acc.score() for c, acc in image_acc.items()}
-    ground = ground_acc.score()
+    rec.metrics = evaluator.metrics()
     t_eval += time.perf_counter() - t4
-    rec.metrics = {
-        "image_plane": {"median": median_score(per_camera),
-                        "per_camera": {c: s.as_dict() for c, s in per_camera.items()}},
-        "ground_plane": ground.as_dict(),
-    }
+    rec.camera_boxes, rec.truth_boxes = evaluator.camera_boxes, evaluator.truth_boxes
+    rec.network_rows, rec.truth_rows = evaluator.network_rows, evaluator.truth_rows
     timings = [central.timings] if mode == "centralized" else [t.timings for t in trackers.values()]
     rec.timing_ms = _timing_summary(timings, n_frames, len(cam_ids), {
         "total": time.perf_counter() - wall, "simulation": t_sim, "tracking": t_track,

@@ -95,7 +95,6 @@ def test_a_chain_carries_a_person_seen_only_at_its_far_end():
 def test_appearance_is_sent_once_and_seeds_the_neighbours_gallery():
     cams = {"a": camera(0, 0, 0), "b": camera(200, 0, 0)}
     trackers = make(cams)
-    graph = {"b": ["a"]}
     sent = []
     for k in range(4):
         people = ([5], walk([20, 0], [0.3, 0], k)[None], {"a"})
@@ -170,7 +169,7 @@ def test_an_id_held_by_another_local_tracker_is_not_adopted():
             boxes, depth, feats = detections(cams[c], ([1, 2], xy))
             tr.observe(k, k * DT, cams[c], boxes, depth, feats)
             tr.fuse([])
-    a, b = trackers["a"].tracks, trackers["b"].tracks
+    a = trackers["a"].tracks
     # b's message claims a's first id for *both* of its trackers' people: a keeps
     # distinct ids for its two people whatever the neighbour says.
     msg = trackers["b"].outgoing()

@@ -5,7 +5,8 @@ import pytest
 
 from camera_agent.geometry import PinholeCamera
 from camera_agent.manager import TrackEstimates
-from services.pipeline import hypothesis_boxes, network_tracks, run_scene
+from services.evaluator import hypothesis_boxes, network_tracks
+from services.pipeline import run_scene
 from sim_bridge.site import load_site
 
 
