@@ -1,29 +1,56 @@
-"""Wire format of the per-frame messages cameras exchange with their graph neighbours.
+"""Wire format of the messages exchanged in the camera mesh: trackers between cameras
+(``codec``), and sensor frames, ground truth, estimates and control (``frames``).
 
 Pure data and bytes: this package knows nothing of the transport (Zenoh) or of files.
 """
 
-from protocol.codec import (
+from protocol.codec import as_json_bytes, decode, encode
+from protocol.fields import MAX_CAMERAS, SCHEMA_VERSION, ProtocolError
+from protocol.frames import (
+    ControlMessage,
+    EstimatesMessage,
+    SensorMessage,
+    TruthMessage,
+    decode_control,
+    decode_estimates,
+    decode_sensor,
+    decode_truth,
+    encode_control,
+    encode_estimates,
+    encode_sensor,
+    encode_truth,
+)
+from protocol.messages import STATE_DIM, TrackerMessage
+from protocol.wire import (
     MAX_MESSAGE_BYTES,
     UPPER_SIZE,
-    as_json_bytes,
-    decode,
-    encode,
     symmetric_from_upper,
     upper_triangle,
 )
-from protocol.messages import SCHEMA_VERSION, STATE_DIM, ProtocolError, TrackerMessage
 
 __all__ = [
+    "MAX_CAMERAS",
     "MAX_MESSAGE_BYTES",
     "SCHEMA_VERSION",
     "STATE_DIM",
     "UPPER_SIZE",
+    "ControlMessage",
+    "EstimatesMessage",
     "ProtocolError",
+    "SensorMessage",
     "TrackerMessage",
+    "TruthMessage",
     "as_json_bytes",
     "decode",
+    "decode_control",
+    "decode_estimates",
+    "decode_sensor",
+    "decode_truth",
     "encode",
+    "encode_control",
+    "encode_estimates",
+    "encode_sensor",
+    "encode_truth",
     "symmetric_from_upper",
     "upper_triangle",
 ]

@@ -9,6 +9,7 @@ are wall-clock on a shared machine: read the ratios, not the absolute values.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 from protocol import as_json_bytes, decode, encode
 from sim_bridge.site import load_site
@@ -76,3 +77,74 @@ def report(scene: str = "street-busy", frames: int | None = None, seed: int = 0)
                  f"encode {m['encode_us']:.0f} us, decode {m['decode_us']:.0f} us per message")
     return "\n".join(lines)
 
+
+
+def chain_site(cameras: int, directory: Path) -> Path:
+    """A street-busy variant with ``cameras`` cameras in a chain (the street's three
+    poses repeated), for scaling the mesh."""
+    base = load_site("street-busy")
+    lines = ['base = "street-busy"', f'name = "street-{cameras}cams"',
+             "graph = [" + ", ".join(f'["cam{i}", "cam{i + 1}"]' for i in range(1, cameras))
+             + "]"]
+    for i in range(cameras):
+        spec = base.cameras[i % len(base.cameras)]
+        lines += ["[[cameras]]", f'id = "cam{i + 1}"',
+                  f"position = [{', '.join(str(v) for v in spec.position)}]",
+                  f"yaw_deg = {spec.yaw_deg}", f"pitch_deg = {spec.pitch_deg}"]
+    path = directory / f"street-{cameras}cams.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def mesh_latency(site_path: Path, frames: int) -> dict:
+    """Router, evaluator, one agent per camera and the simulator as processes; the
+    simulator's median and p95 latency from publishing a frame to the last camera's
+    fused output, against the in-process tracking time of the same frames."""
+    import re
+    import subprocess
+    import sys
+
+    from .up import free_port, ommatidia, stop_all, wait_for_port, Child
+
+    site = load_site(site_path)
+    port = free_port()
+    env = {**__import__("os").environ, "OMMATIDIA_CONNECT": f"tcp/127.0.0.1:{port}"}
+    children = []
+
+    def start(name, *args, capture=False):
+        proc = subprocess.Popen(ommatidia(*args), env=env, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.PIPE if capture else subprocess.DEVNULL,
+                                text=True)
+        children.append(Child(name, proc))
+        return proc
+
+    try:
+        router = start("router", "router", "--listen", f"tcp/127.0.0.1:{port}")
+        wait_for_port(port, router, 20)
+        start("evaluator", "evaluate", str(site_path), "--quiet")
+        for cam in site.cameras:
+            start(cam.id, "camera", str(site_path), "--id", cam.id, "--deadline-ms", "2000")
+        sim = start("sim", "sim", str(site_path), "--frames", str(frames), capture=True)
+        _, err = sim.communicate(timeout=600)
+    finally:
+        stop_all(children)
+    found = re.search(r"median ([\d.]+) ms, p95 ([\d.]+) ms", err)
+    if not found:
+        raise RuntimeError(f"no latency line from the simulator: {err[-500:]}")
+    local = run_scene(site, "collaborative", 0, frames).timing_ms
+    return {"cameras": len(site.cameras), "median_ms": float(found.group(1)),
+            "p95_ms": float(found.group(2)),
+            "in_process_ms": local["tracking"] / frames}
+
+
+def mesh_report(frames: int = 200) -> str:
+    import tempfile
+    lines = [f"mesh latency, {frames} frames of street-busy, every process on this machine",
+             f"{'cameras':>8s} {'median ms':>10s} {'p95 ms':>8s} {'in-process ms':>14s} "
+             f"{'mesh adds ms':>13s}"]
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in (3, 12):
+            m = mesh_latency(chain_site(n, Path(tmp)), frames)
+            lines.append(f"{m['cameras']:8d} {m['median_ms']:10.2f} {m['p95_ms']:8.2f} "
+                         f"{m['in_process_ms']:14.2f} {m['median_ms'] - m['in_process_ms']:13.2f}")
+    return "\n".join(lines)

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from sim_bridge.site import SiteError, load_site
 
+from .mesh import MeshError
 from .pipeline import MODES, RunRecord, run_scene
 
 DEFAULT_SCENE = "street-busy"
@@ -65,11 +66,8 @@ def write_outputs(rec: RunRecord, out: Path) -> None:
     write_ground_csv(out / "ground_truth.csv", rec.truth_rows)
 
 
-def cmd_run(args: argparse.Namespace) -> int:
-    site = load_site(args.scene)
-    label = f"{site.name} {args.mode} seed {args.seed}"
-    rec = run_scene(site, args.mode, args.seed, args.frames,
-                    progress=None if args.quiet else Progress(label))
+def emit(rec: RunRecord, args: argparse.Namespace, label: str) -> int:
+    """Print the table and write --json / --out / --plot; 130 if the run was cut short."""
     if rec.interrupted:
         print(f"interrupted: the scores below cover the first {rec.frames} frames",
               file=sys.stderr)
@@ -81,18 +79,74 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.out:
         write_outputs(rec, Path(args.out))
         print(f"tracks and ground truth: {args.out}/")
-    if args.plot != "none":
+    if getattr(args, "plot", "none") != "none":
         from .plots import birds_eye
         plot = Path(args.plot or (Path(args.out or ".") /
-                                  f"{site.name}_{args.mode}_seed{args.seed}.png"))
-        birds_eye(site, rec.truth_rows, rec.network_rows, plot, label)
+                                  f"{rec.site.name}_{rec.mode}_seed{rec.seed}.png"))
+        birds_eye(rec.site, rec.truth_rows, rec.network_rows, plot, label)
         print(f"bird's-eye view: {plot}")
     return 130 if rec.interrupted else 0
 
 
+def cmd_run(args: argparse.Namespace) -> int:
+    site = load_site(args.scene)
+    label = f"{site.name} {args.mode} seed {args.seed}"
+    rec = run_scene(site, args.mode, args.seed, args.frames,
+                    progress=None if args.quiet else Progress(label))
+    return emit(rec, args, label)
+
+
+def _settings(args: argparse.Namespace, site=None):
+    from .mesh import resolve_settings
+    return resolve_settings(getattr(args, "connect", None), getattr(args, "mesh_mode", None),
+                            getattr(args, "listen", None), site)
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from .mesh import run_router
+    return run_router(args.listen, args.config)
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from sim_bridge.publisher import run_sim
+    site = load_site(args.scene)
+    return run_sim(site, args.seed, args.frames, _settings(args, site), args.wait_agents,
+                   args.step_timeout, args.realtime)
+
+
+def cmd_camera(args: argparse.Namespace) -> int:
+    from camera_agent.agent import CameraAgent
+    site = load_site(args.scene)
+    agent = CameraAgent(site, args.id, _settings(args, site), args.deadline_ms,
+                        args.realtime, args.max_age_ms)
+    return agent.run()
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from .evaluate import MeshEvaluator
+    site = load_site(args.scene)
+    evaluator = MeshEvaluator(site, _settings(args, site),
+                              None if args.quiet else Progress(f"{site.name} mesh"))
+    rec = evaluator.run(idle_timeout_s=args.idle_timeout)
+    return emit(rec, args, f"{site.name} mesh seed {rec.seed}")
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    from .status import print_status
+    return print_status(_settings(args), args.site, args.timeout)
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    from .up import up
+    site = load_site(args.scene)
+    return up(site, args.scene, args.seed, args.frames, args.json, args.out,
+              args.deadline_ms, args.port)
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
-    from .benchmark import report
-    print(report(args.scene, args.frames, args.seed))
+    from .benchmark import mesh_report, report
+    print(mesh_report(args.frames or 200) if args.mesh else report(args.scene, args.frames,
+                                                                    args.seed))
     return 0
 
 
@@ -126,10 +180,81 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.set_defaults(func=cmd_run)
 
+    def mesh_flags(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--connect", metavar="ENDPOINTS",
+                       help="Zenoh endpoints, comma-separated (env OMMATIDIA_CONNECT; "
+                            "default tcp/127.0.0.1:7447)")
+        p.add_argument("--mesh-mode", choices=("client", "peer"),
+                       help="client of a router or peer (env OMMATIDIA_MODE)")
+        p.add_argument("--listen", metavar="ENDPOINTS",
+                       help="endpoints a peer listens on (env OMMATIDIA_LISTEN)")
+
+    router = sub.add_parser("router", help="a Zenoh router for the mesh")
+    router.add_argument("--listen", default="tcp/127.0.0.1:7447")
+    router.add_argument("--config", metavar="FILE", help="router configuration (JSON)")
+    router.set_defaults(func=cmd_router)
+
+    sim = sub.add_parser("sim", help="the simulator as a process on the mesh")
+    sim.add_argument("scene")
+    sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--frames", type=_positive, default=None)
+    sim.add_argument("--wait-agents", type=float, default=60.0, metavar="S",
+                     help="seconds to wait for every agent before starting")
+    sim.add_argument("--step-timeout", type=float, default=5.0, metavar="S",
+                     help="frame-synchronous: seconds to wait for every camera per frame")
+    sim.add_argument("--realtime", action="store_true",
+                     help="publish at the site's frame rate without waiting for anyone")
+    mesh_flags(sim)
+    sim.set_defaults(func=cmd_sim)
+
+    camera = sub.add_parser("camera", help="one camera agent on the mesh")
+    camera.add_argument("scene")
+    camera.add_argument("--id", required=True, help="camera id in the site")
+    camera.add_argument("--deadline-ms", type=float, default=100.0,
+                        help="frame-synchronous: longest wait for neighbours' messages")
+    camera.add_argument("--realtime", action="store_true",
+                        help="fuse the latest neighbour data instead of waiting per frame")
+    camera.add_argument("--max-age-ms", type=float, default=500.0,
+                        help="real time: oldest neighbour data still fused")
+    mesh_flags(camera)
+    camera.set_defaults(func=cmd_camera)
+
+    evaluate = sub.add_parser("evaluate", help="the evaluator service on the mesh")
+    evaluate.add_argument("scene")
+    evaluate.add_argument("--json", metavar="PATH")
+    evaluate.add_argument("--out", metavar="DIR")
+    evaluate.add_argument("--plot", metavar="PATH", default="none")
+    evaluate.add_argument("--idle-timeout", type=float, default=120.0, metavar="S",
+                          help="score what arrived if nothing new comes for this long")
+    evaluate.add_argument("--quiet", action="store_true")
+    mesh_flags(evaluate)
+    evaluate.set_defaults(func=cmd_evaluate)
+
+    status = sub.add_parser("status", help="list live agents and what they are doing")
+    status.add_argument("--site", help="only this site's agents")
+    status.add_argument("--timeout", type=float, default=2.0)
+    mesh_flags(status)
+    status.set_defaults(func=cmd_status)
+
+    upp = sub.add_parser("up", help="router, sim, agents and evaluator as processes")
+    upp.add_argument("scene", nargs="?", default=DEFAULT_SCENE)
+    upp.add_argument("--seed", type=int, default=0)
+    upp.add_argument("--frames", type=_positive, default=None)
+    upp.add_argument("--json", metavar="PATH")
+    upp.add_argument("--out", metavar="DIR")
+    upp.add_argument("--port", type=int, default=None, help="router port (default: a free one)")
+    upp.add_argument("--deadline-ms", type=float, default=2000.0,
+                     help="cameras' wait for neighbours per frame; longer than an agent's "
+                          "default so that a simulation over processes is exactly "
+                          "reproducible even on a loaded machine")
+    upp.set_defaults(func=cmd_up)
+
     bench = sub.add_parser("bench", help="per-module times next to the paper's, message sizes")
     bench.add_argument("scene", nargs="?", default=DEFAULT_SCENE)
     bench.add_argument("--frames", type=_positive, default=None)
     bench.add_argument("--seed", type=int, default=0)
+    bench.add_argument("--mesh", action="store_true",
+                       help="latency over the mesh for 3 and 12 camera processes instead")
     bench.set_defaults(func=cmd_bench)
 
     rep = sub.add_parser("report", help="all sequences x modes x seeds, mean, as a table")
@@ -161,6 +286,9 @@ def main(argv: list[str] | None = None) -> int:
     except SiteError as err:
         print(f"ommatidia: {err}", file=sys.stderr)
         return 2
+    except MeshError as err:
+        print(f"ommatidia: {err}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("ommatidia: interrupted", file=sys.stderr)
         return 130

@@ -14,7 +14,6 @@ from typing import Callable
 
 
 from camera_agent.manager import CameraTracker, CentralTracker
-from camera_agent.measurement import SensorNoise
 from camera_agent.tracks import TrackerConfig
 from protocol import decode, encode
 from sim_bridge.site import Site
@@ -60,7 +59,7 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
     world = World(site, seed, frames)
     n_frames = world.frames
     sensor = site.sensor
-    noise = SensorNoise(sensor.box_noise_frac, sensor.depth_noise_rel, sensor.depth_noise_abs)
+    noise = site.sensor_noise()
     cam_ids = list(world.cameras)
     dim = sensor.appearance_dim
     if mode == "centralized":

@@ -18,13 +18,14 @@ from __future__ import annotations
 import dataclasses
 import tomllib
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import (BaseModel, ConfigDict, Field, PrivateAttr, ValidationError,
                       ValidationInfo, field_validator, model_validator)
 
 from camera_agent.geometry import PinholeCamera
+from camera_agent.measurement import SensorNoise
 from camera_agent.tracks import TrackerConfig, global_id_base
 
 SCENES_DIR = Path(__file__).with_name("scenes")
@@ -171,6 +172,16 @@ class SensorModel(_Strict):
         return self
 
 
+class MeshSpec(_Strict):
+    """Where this site's processes meet (flags and environment variables override it)."""
+
+    mode: Literal["client", "peer"] = Field(
+        "client", description="client of a router, or peer with explicit endpoints")
+    connect: list[str] = Field(default_factory=list, description="Zenoh endpoints to "
+                               "connect to, e.g. tcp/127.0.0.1:7447")
+    listen: list[str] = Field(default_factory=list, description="endpoints a peer listens on")
+
+
 def _inside_rects(points: np.ndarray, rects: np.ndarray, tol: float = 1e-9) -> np.ndarray:
     """Whether each point (..., 2) lies in the union of rectangles (k, 4) x0,y0,x1,y1."""
     p = np.asarray(points, dtype=float)[..., None, :]
@@ -197,6 +208,7 @@ class Site(_Strict):
     drones: list[DroneSpec] = Field(default_factory=list)
     pedestrians: PedestrianSpec = PedestrianSpec(count=0)
     sensor: SensorModel = SensorModel()
+    mesh: MeshSpec = MeshSpec()
     tracker: dict[str, float] = Field(
         default_factory=dict, description="overrides of camera_agent.tracks.TrackerConfig "
                                           "(gates, lifecycle rules), by field name")
@@ -310,6 +322,11 @@ class Site(_Strict):
             if value < 0:
                 raise ValueError(f"tracker setting '{key}' must be >= 0, got {value}")
         return values
+
+    def sensor_noise(self) -> SensorNoise:
+        """What a camera agent knows of its sensor's noise (for its measurement R)."""
+        m = self.sensor
+        return SensorNoise(m.box_noise_frac, m.depth_noise_rel, m.depth_noise_abs)
 
     def tracker_config(self) -> TrackerConfig:
         """The tracker parameters: defaults with this site's [tracker] overrides."""

@@ -10,6 +10,7 @@ import pytest
 from pydantic import ValidationError
 
 from protocol import (
+    MAX_CAMERAS,
     MAX_MESSAGE_BYTES,
     SCHEMA_VERSION,
     STATE_DIM,
@@ -217,7 +218,7 @@ def _bad_matrices():
         ({"frame": 1.5}, "frame: expected an integer"),
         ({"stamp": float("nan")}, "stamp: expected a finite number"),
         ({"sender": ""}, "non-empty string"),
-        ({"schema_version": 2}, r"unsupported schema version 2 \(this build speaks 1\)"),
+        ({"schema_version": 1}, r"unsupported schema version 1 \(this build speaks 3\)"),
     ],
 )
 def test_construction_rejects_invalid_fields(change, match):
@@ -247,9 +248,10 @@ def test_non_bytes_input_raises_protocol_error():
 
 def test_wrong_version_is_rejected_first():
     wire = wire_of(make_message(3))
-    wire["v"] = 2
+    wire["v"] = 1
     del wire["p"]  # the version must be reported, not the missing field
-    with pytest.raises(ProtocolError, match=r"^unsupported schema version 2 \(this build speaks 1\)$"):
+    del wire["k"]  # nor the missing kind, which version 1 did not have
+    with pytest.raises(ProtocolError, match=r"^unsupported schema version 1 \(this build speaks 3\)$"):
         decode(pack(wire))
 
 
@@ -281,7 +283,7 @@ def test_depth_and_length_bombs(bomb):
         decode(bomb)
 
 
-@pytest.mark.parametrize("key", "v s f t i g b p u U m l ak ag ab".split())
+@pytest.mark.parametrize("key", "k v s f t i g b p ui um Um u U m lc lo li lv ak ag ab".split())
 def test_missing_key_names_the_field(key):
     wire = wire_of(make_message(3))
     del wire[key]
@@ -313,13 +315,18 @@ def test_unknown_key_is_rejected():
         ("p", "abc", "predictions"),
         ("p", b"\x00" * 4, r"predictions.*expected 84 bytes \(21 x <f4\), got 4"),
         ("U", b"\x00" * (3 * 49 * 4), "info_matrices.*expected 336 bytes"),
+        ("u", b"\x00" * (2 * 7 * 4), r"info_vectors.*expected 84 bytes \(21 x <f4\), got 56"),
+        ("ui", [0, 1, 2], "info rows.*expected bytes"),
+        ("ui", b"\x00" * 6, "info rows.*not a whole number"),
+        ("ui", b"\x01\x00\x00\x00", r"info_vectors mask.*expected 1 bytes"),
+        ("um", b"\x7f\x7f", r"info_vectors mask.*expected 3 bytes"),
+        ("Um", b"\x00" * 12, r"info_matrices.*expected \d+ bytes"),
         ("m", b"\x00" * 4, "misses.*expected 12 bytes"),
-        ("l", [1, 2], "lookup"),
-        ("l", {1.5: {"cam0": 1}}, "lookup key: expected an integer"),
-        ("l", {"x": {"cam0": 1}}, "lookup key: expected an integer"),
-        ("l", {1: {"cam0": "one"}}, r"lookup\[1\]\['cam0'\]: expected an integer"),
-        ("l", {1: {7: 1}}, "camera ids must be non-empty strings"),
-        ("l", {1: 5}, r"lookup\[1\]: expected a mapping"),
+        ("lc", b"cam0", "lookup cameras.*expected list"),
+        ("lc", ["cam0", 7], "lookup cameras.*expected a list of strings"),
+        ("lo", b"\x00" * 3, "lookup owners.*not a whole number"),
+        ("li", b"\x00" * 3, r"lookup camera indices.*expected \d+ bytes"),
+        ("lv", b"\x00" * 3, r"lookup values.*expected \d+ bytes"),
         ("ak", b"\x00" * 5, "appearance keys"),
         ("ag", b"\x00" * 3, "appearance gallery sizes"),
         ("ab", b"\x00" * 3, "appearance features"),
@@ -385,6 +392,79 @@ def test_appearance_blob_inconsistencies():
         decode(pack(dict(wire, ab=features.tobytes())))
 
 
+# --- look-up tables on the wire ------------------------------------------------------
+
+
+def with_lookup(n: int, cameras: tuple[str, ...] = ("cam1", "cam2", "cam3")) -> TrackerMessage:
+    """``n`` trackers, each with a look-up entry for every camera in ``cameras``."""
+    msg = make_message(n, lookup=False, appearance_dim=None)
+    lookup = {int(i): {cam: int(i) + k for k, cam in enumerate(cameras)} for i in msg.ids}
+    return TrackerMessage(**{**dict(msg), "lookup": lookup})
+
+
+def test_lookup_travels_as_columns():
+    msg = TrackerMessage(**{**dict(make_message(3, lookup=False)), "ids": [10, 11, 12],
+                            "appearance": {},
+                            "lookup": {12: {"cam1": 7, "drone2": -1}, 10: {"drone2": 1 << 40}}})
+    wire = wire_of(msg)
+    assert "l" not in wire
+    assert wire["lc"] == ["cam1", "drone2"]
+    assert np.frombuffer(wire["lo"], "<i4").tolist() == [2, 2, 0]
+    assert np.frombuffer(wire["li"], "<i2").tolist() == [0, 1, 1]
+    assert np.frombuffer(wire["lv"], "<i8").tolist() == [7, -1, 1 << 40]
+    back = decode(encode(msg))
+    assert back.lookup == msg.lookup
+    assert list(back.lookup) == [12, 10]  # order survives too
+
+
+def test_empty_tables_are_dropped_on_construction():
+    msg = TrackerMessage(**{**dict(make_message(3, lookup=False)), "lookup": {}})
+    first = int(msg.ids[0])
+    rebuilt = TrackerMessage(**{**dict(msg), "lookup": {first: {}}})
+    assert rebuilt.lookup == {}
+    assert decode(encode(rebuilt)) == rebuilt
+
+
+def test_lookup_camera_limit():
+    names = tuple(f"c{k}" for k in range(MAX_CAMERAS))
+    msg = with_lookup(1, names)
+    assert decode(encode(msg)) == msg
+    with pytest.raises(ValidationError, match=f"at most {MAX_CAMERAS}"):
+        with_lookup(1, (*names, "one-too-many"))
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        ({"lo": [0, 0, 3]}, r"lookup owners.*rows must be in \[0, 3\), got 0 to 3"),
+        ({"lo": [-1, 0, 1]}, r"lookup owners.*rows must be in \[0, 3\)"),
+        ({"li": [0, 1, 2]}, r"lookup camera indices.*in \[0, 2\), got 0 to 2"),
+        ({"li": [0, 0, 0]}, "lookup cameras.*every camera must be used"),
+        ({"lo": [0, 0, 1], "li": [0, 0, 1]}, "a tracker may name each camera only once"),
+        ({"lc": ["a", "a"]}, "lookup cameras.*must be unique"),
+        ({"lc": ["a", ""]}, "camera ids must be non-empty strings"),
+    ],
+)
+def test_lookup_columns_are_validated(change, match):
+    msg = TrackerMessage(**{**dict(make_message(3, lookup=False, appearance_dim=None)),
+                            "lookup": {}})
+    a, b = msg.ids[:2].tolist()
+    wire = wire_of(TrackerMessage(**{**dict(msg), "lookup": {a: {"x": 1, "y": 2}, b: {"y": 3}}}))
+    assert np.frombuffer(wire["lo"], "<i4").tolist() == [0, 0, 1]
+    dtypes = {"lo": "<i4", "li": "<i2"}
+    wire.update({key: np.array(value, dtypes[key]).tobytes() if key in dtypes else value
+                 for key, value in change.items()})
+    with pytest.raises(ProtocolError, match=match):
+        decode(pack(wire))
+
+
+def test_wrong_kind_is_rejected():
+    wire = wire_of(make_message(3))
+    wire["k"] = "sensor"
+    with pytest.raises(ProtocolError, match="^expected a tracker message, got sensor$"):
+        decode(pack(wire))
+
+
 # --- fuzzing -------------------------------------------------------------------------
 
 
@@ -423,20 +503,35 @@ def test_msgpack_is_at_least_three_times_smaller_than_json():
     packed, as_json = len(encode(msg)), len(as_json_bytes(msg))
     per_tracker_packed = (packed - len(encode(TrackerMessage.empty("cam3", 1234, 41.125)))) / n
     # 3 x 8 (ids) + 7 x 4 x 2 (prediction, u) + 28 x 4 (U) + 4 (misses) = 196 bytes,
-    # plus the look-up table of every other tracker.
-    assert 196 <= per_tracker_packed < 240
+    # plus 9 (its row in ui and its masks in um, Um: every entry is set) and the look-up
+    # table of every other tracker.
+    assert 205 <= per_tracker_packed < 249
+    assert 3 * packed <= as_json, (packed, as_json)
+
+
+def test_columnar_lookup_keeps_msgpack_three_times_smaller_than_json():
+    """The realistic case: 15 trackers each known to three cameras, no appearance.
+    JSON keeps the natural nested tables."""
+    msg = with_lookup(15)
+    packed, as_json = len(encode(msg)), len(as_json_bytes(msg))
+    assert json.loads(as_json_bytes(msg))["l"][str(msg.ids[0])] == msg.lookup[int(msg.ids[0])]
+    per_tracker = (packed - len(encode(TrackerMessage.empty("cam3", 1234, 41.125)))) / 15
+    # 196 bytes of filter state, 4 + 1 + 4 of ui, um, Um, 3 x (4 + 2 + 8) of look-up
+    # columns, and the camera list.
+    assert 247 <= per_tracker < 249
     assert 3 * packed <= as_json, (packed, as_json)
 
 
 def test_msgpack_still_wins_against_shortest_decimal_json():
     """JSON written with the shortest float32 decimals, instead of the 17-digit float64
-    ones ``as_json_bytes`` uses, narrows the gap but msgpack stays 2.4x smaller."""
+    ones ``as_json_bytes`` uses, narrows the gap but msgpack stays 2.3x smaller (2.4x
+    before every dense row also paid 9 bytes of ``ui``, ``um`` and ``Um``)."""
     msg = make_message(15, appearance_dim=None)
     content = json.loads(as_json_bytes(msg))
     for key in ("p", "u", "U"):
         content[key] = [[float(str(np.float32(x))) for x in row] for row in content[key]]
     shortest = len(json.dumps(content, separators=(",", ":")))
-    assert 2.4 * len(encode(msg)) <= shortest < len(as_json_bytes(msg))
+    assert 2.3 * len(encode(msg)) <= shortest < len(as_json_bytes(msg))
 
 
 def test_json_carries_the_same_content():
@@ -446,3 +541,169 @@ def test_json_carries_the_same_content():
     upper = np.array(content["U"], np.float32)
     np.testing.assert_array_equal(upper, upper_triangle(msg.info_matrices))
     assert {int(k) for k in content["a"]} == set(msg.appearance)
+
+
+# --- sparse information on the wire --------------------------------------------------
+
+
+def sparse_message(n: int = 15, informed: tuple[int, ...] = (2, 7, 11)) -> TrackerMessage:
+    """A realistic frame: ``n`` trackers known to three cameras each, of which only the
+    rows ``informed`` had a measurement of their own, so every other u, U is exactly zero.
+    A measurement observes position and size (x, y, z, w, h) with sigmas of 0.1 to 1, so
+    U = diag(1 / sigma^2) there, zero on the velocities, and u = U z."""
+    msg = with_lookup(n)
+    rng = np.random.default_rng(5)
+    info_vectors = np.zeros((n, STATE_DIM))
+    info_matrices = np.zeros((n, STATE_DIM, STATE_DIM))
+    for row in informed:
+        sigmas = np.array([0.1, 0.1, 0.3, 0.5, 1.0]) * rng.uniform(0.8, 1.0, size=5)
+        u_diag = np.zeros(STATE_DIM)
+        u_diag[:5] = 1 / sigmas**2
+        z = msg.predictions[row].astype(np.float64) + rng.normal(size=STATE_DIM) * 0.2
+        info_matrices[row] = np.diag(u_diag)
+        info_vectors[row] = info_matrices[row] @ z
+    return TrackerMessage(
+        **{**dict(msg), "info_vectors": info_vectors, "info_matrices": info_matrices}
+    )
+
+
+def test_sparse_information_keeps_msgpack_three_times_smaller_than_json():
+    msg = sparse_message()
+    assert sum(np.any(m != 0) for m in msg.info_matrices) == 3
+    assert all(len(table) == 3 for table in msg.lookup.values()) and len(msg.lookup) == 15
+    packed, as_json = len(encode(msg)), len(as_json_bytes(msg))
+    # JSON keeps its natural full form: every tracker's u and U, zeros included.
+    content = json.loads(as_json_bytes(msg))
+    assert len(content["u"]) == len(content["U"]) == 15
+    assert 3 * packed <= as_json, (packed, as_json)
+
+
+def test_sparse_information_round_trip():
+    msg = sparse_message()
+    wire = wire_of(msg)
+    assert np.frombuffer(wire["ui"], "<i4").tolist() == [2, 7, 11]
+    # Only x, y, z, w, h are measured: 5 entries of u and the 5 diagonal ones of U.
+    assert np.frombuffer(wire["um"], "<u1").tolist() == [0b11111] * 3
+    diagonal = sum(1 << j for j in (0, 7, 13, 18, 22))  # (0,0) (1,1) (2,2) (3,3) (4,4)
+    assert np.frombuffer(wire["Um"], "<u4").tolist() == [diagonal] * 3
+    assert len(wire["u"]) == len(wire["U"]) == 3 * 5 * 4
+    back = decode(encode(msg))
+    assert back == msg
+    for name in ("info_vectors", "info_matrices"):
+        got, sent = getattr(back, name), getattr(msg, name)
+        assert got.dtype == np.float32 and got.shape == sent.shape
+        assert got.tobytes() == sent.tobytes()  # bit-exact, exact zeros included
+    quiet = np.setdiff1d(np.arange(15), [2, 7, 11])
+    assert not back.info_vectors[quiet].any() and not back.info_matrices[quiet].any()
+    assert not np.signbit(back.info_matrices[quiet]).any()
+    assert not back.info_vectors.flags.writeable
+
+
+def test_information_rows_edge_cases():
+    # No information at all: ui, u and U are empty.
+    quiet = sparse_message(informed=())
+    wire = wire_of(quiet)
+    assert wire["ui"] == wire["um"] == wire["Um"] == wire["u"] == wire["U"] == b""
+    assert decode(encode(quiet)) == quiet
+    # A row whose only information is in U (u = 0), and one holding just -0.0, travel.
+    msg = sparse_message(n=4, informed=(1,))
+    vectors = msg.info_vectors.copy()
+    vectors[1] = 0.0
+    vectors[3, 2] = -0.0
+    msg = TrackerMessage(**{**dict(msg), "info_vectors": vectors})
+    wire = wire_of(msg)
+    assert np.frombuffer(wire["ui"], "<i4").tolist() == [1, 3]
+    assert np.frombuffer(wire["um"], "<u1").tolist() == [0, 0b100]
+    assert np.frombuffer(wire["Um"], "<u4").tolist()[1] == 0
+    back = decode(encode(msg))
+    assert back.info_vectors.tobytes() == msg.info_vectors.tobytes()
+    assert np.signbit(back.info_vectors[3, 2])
+    # Every row informed: the dense case.
+    dense = make_message(5)
+    wire = wire_of(dense)
+    assert np.frombuffer(wire["ui"], "<i4").tolist() == [0, 1, 2, 3, 4]
+    assert np.frombuffer(wire["Um"], "<u4").tolist() == [(1 << UPPER_SIZE) - 1] * 5
+    assert decode(encode(dense)) == dense
+
+
+@pytest.mark.parametrize(
+    "rows, match",
+    [
+        ([2, 7, 15], r"info rows.*rows must be in \[0, 15\), got 2 to 15"),
+        ([-1, 7, 11], r"info rows.*rows must be in \[0, 15\), got -1 to 11"),
+        ([7, 2, 11], "info rows.*strictly increasing"),
+        ([2, 7, 7], "info rows.*strictly increasing"),
+    ],
+)
+def test_information_rows_are_validated(rows, match):
+    wire = wire_of(sparse_message())
+    wire["ui"] = np.array(rows, "<i4").tobytes()
+    with pytest.raises(ProtocolError, match=match):
+        decode(pack(wire))
+
+
+def test_listed_rows_must_carry_information():
+    wire = wire_of(sparse_message())
+    # Row 7 (the second listed) loses its entries: its masks are zero and u, U shorter.
+    wire["um"] = np.array([0b11111, 0, 0b11111], "<u1").tobytes()
+    wire["Um"] = np.frombuffer(wire["Um"], "<u4") * np.array([1, 0, 1], "<u4")
+    wire["Um"] = wire["Um"].astype("<u4").tobytes()
+    wire["u"] = wire["u"][:20] + wire["u"][40:]
+    wire["U"] = wire["U"][:20] + wire["U"][40:]
+    with pytest.raises(ProtocolError, match="info rows.*row 7 is listed but its u and U are all zero"):
+        decode(pack(wire))
+
+
+@pytest.mark.parametrize("key, field", [("u", "info_vectors"), ("U", "info_matrices")])
+def test_masked_values_must_be_non_zero(key, field):
+    wire = wire_of(sparse_message())
+    values = np.frombuffer(wire[key], "<f4").copy()
+    values[6] = 0.0
+    with pytest.raises(ProtocolError, match=f"{field} .*a value named by the mask is zero"):
+        decode(pack(dict(wire, **{key: values.tobytes()})))
+
+
+@pytest.mark.parametrize(
+    "key, dtype, mask, match",
+    [("um", "<u1", 1 << 7, r"info_vectors mask.*below 2\*\*7, got \d+"),
+     ("Um", "<u4", 1 << 28, r"info_matrices mask.*below 2\*\*28, got \d+")],
+)
+def test_mask_bits_past_the_row_are_refused(key, dtype, mask, match):
+    wire = wire_of(sparse_message())
+    masks = np.frombuffer(wire[key], dtype).copy()
+    masks[2] |= mask
+    with pytest.raises(ProtocolError, match=match):
+        decode(pack(dict(wire, **{key: masks.tobytes()})))
+
+
+def test_sparse_blobs_must_match_the_listed_rows():
+    wire = wire_of(sparse_message())
+    with pytest.raises(ProtocolError, match=r"info_vectors mask.*expected 2 bytes"):
+        decode(pack(dict(wire, ui=np.array([2, 7], "<i4").tobytes())))
+    with pytest.raises(ProtocolError, match=r"info_vectors.*expected 60 bytes"):
+        decode(pack(dict(wire, u=wire["u"][:-4])))
+    masks = np.frombuffer(wire["Um"], "<u4").copy()
+    masks[2] = 1  # 5 + 5 + 1 entries named, 15 sent
+    with pytest.raises(ProtocolError, match=r"info_matrices.*expected 44 bytes.*got 60"):
+        decode(pack(dict(wire, Um=masks.tobytes())))
+    upper = np.frombuffer(wire["U"], "<f4").copy()
+    upper[5] = np.inf
+    with pytest.raises(ProtocolError, match="info_matrices: contains NaN or inf"):
+        decode(pack(dict(wire, U=upper.tobytes())))
+
+
+def test_sparse_truncation_and_byte_flips():
+    data = encode(sparse_message())
+    for end in range(len(data)):
+        with pytest.raises(ProtocolError):
+            decode(data[:end])
+    rng = np.random.default_rng(4)
+    raw = np.frombuffer(data, np.uint8)
+    start = data.index(b"\xa2ui")  # aim half the flips at the ui/u/U keys and blobs
+    for k in range(300):
+        corrupted = raw.copy()
+        lo = start if k % 2 else 0
+        hi = min(len(raw), start + 200) if k % 2 else len(raw)
+        where = rng.choice(np.arange(lo, hi), size=rng.integers(1, 6), replace=False)
+        corrupted[where] = rng.integers(0, 256, size=len(where))
+        _decode_or_protocol_error(corrupted.tobytes())

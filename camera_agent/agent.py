@@ -1,0 +1,159 @@
+"""`ommatidia camera`: one camera's tracker as its own process on the Zenoh mesh.
+
+A thin shell around :class:`camera_agent.manager.CameraTracker`: it subscribes to its
+own sensor key and to its neighbours' tracker keys (never a wildcard), publishes its
+tracker message and its estimates, and answers status queries.
+
+Frame-synchronous mode (simulation): frame k is fused once every neighbour's frame-k
+message is in or the deadline passes, then the agent goes on with what it has; a missing
+or dead neighbour never blocks it.  Real-time mode: the agent runs on the frames as they
+come and fuses each neighbour's latest message if it is no older than ``max_age``.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+import time
+from collections import defaultdict
+
+from protocol import (EstimatesMessage, ProtocolError, decode, decode_control, decode_sensor,
+                      encode, encode_estimates, keys)
+from services.mesh import MeshSettings, Stop, open_session, say
+from sim_bridge.site import Site, SiteError
+
+from .geometry import PinholeCamera
+from .manager import CameraTracker
+
+
+class CameraAgent:
+    def __init__(self, site: Site, camera_id: str, settings: MeshSettings,
+                 deadline_ms: float = 100.0, realtime: bool = False, max_age_ms: float = 500.0):
+        if camera_id not in {c.id for c in site.cameras}:
+            known = ", ".join(c.id for c in site.cameras)
+            raise SiteError(f"{site.name}: no camera {camera_id!r} (cameras: {known})")
+        self.site, self.camera_id, self.settings = site, camera_id, settings
+        self.neighbours = site.neighbours_of(camera_id)
+        self.deadline = deadline_ms / 1e3
+        self.realtime, self.max_age = realtime, max_age_ms / 1e3
+        self.tracker = CameraTracker(camera_id, site.tracker_config(), site.sensor_noise(),
+                                     site.sensor.appearance_dim)
+        self._frames: queue.Queue[bytes] = queue.Queue()
+        self._inbox: dict[int, dict[str, object]] = defaultdict(dict)
+        self._latest: dict[str, tuple[float, object]] = {}
+        self._arrived = threading.Condition()
+        self._end_frames: int | None = None
+        self.frame, self.cycle_ms, self.dropped = -1, 0.0, 0
+        self.received: dict[str, int] = {}  # tracker messages per sender
+
+    # -- callbacks (Zenoh threads) ----------------------------------------------------
+    def _on_tracks(self, sample) -> None:
+        sender = keys.last_chunk(sample.key_expr)
+        try:
+            msg = decode(sample.payload.to_bytes())
+            if msg.sender != sender:
+                raise ProtocolError(f"sender {msg.sender!r} published on {sender}'s key")
+        except ProtocolError as err:
+            self.dropped += 1
+            say(f"{self.camera_id}: dropped a message from {sender}: {err}")
+            return
+        with self._arrived:
+            self.received[sender] = self.received.get(sender, 0) + 1
+            if msg.frame > self.frame:
+                self._inbox[msg.frame][sender] = msg
+            self._latest[sender] = (time.monotonic(), msg)
+            self._arrived.notify_all()
+
+    def _on_control(self, sample) -> None:
+        try:
+            ctl = decode_control(sample.payload.to_bytes())
+        except ProtocolError as err:
+            say(f"{self.camera_id}: dropped a control message: {err}")
+            return
+        if ctl.event == "end":
+            with self._arrived:
+                self._end_frames = ctl.frames
+                self._arrived.notify_all()
+
+    def status(self) -> dict:
+        return {"id": self.camera_id, "role": "camera", "site": self.site.name,
+                "frame": self.frame, "cycle_ms": round(self.cycle_ms, 3),
+                "neighbours": self.neighbours,
+                "mode": "realtime" if self.realtime else "frame-synchronous",
+                "received": dict(self.received), "dropped": self.dropped}
+
+    # -- the loop ---------------------------------------------------------------------
+    def _neighbour_messages(self, frame: int) -> list:
+        """This frame's neighbour messages: wait for all of them until the deadline
+        (frame-synchronous), or take each neighbour's latest fresh one (real time)."""
+        with self._arrived:
+            if self.realtime:
+                now = time.monotonic()
+                return [m for t, m in self._latest.values() if now - t <= self.max_age]
+            give_up = time.monotonic() + self.deadline
+            while (len(self._inbox[frame]) < len(self.neighbours)
+                   and (left := give_up - time.monotonic()) > 0):
+                self._arrived.wait(left)
+            inbox = list(self._inbox.pop(frame).values())
+            for old in [f for f in self._inbox if f <= frame]:
+                del self._inbox[old]
+            return inbox
+
+    def _cycle(self, data: bytes, pub_tracks, pub_estimates) -> None:
+        try:
+            s = decode_sensor(data)
+        except ProtocolError as err:
+            self.dropped += 1
+            say(f"{self.camera_id}: dropped a sensor frame: {err}")
+            return
+        start = time.perf_counter()
+        cam = PinholeCamera(s.focal, s.cx, s.cy, s.width, s.height, s.rotation, s.position)
+        self.tracker.observe(s.frame, s.time, cam, s.boxes, s.depth, s.features)
+        pub_tracks.put(encode(self.tracker.outgoing()))
+        computing = time.perf_counter() - start
+        inbox = self._neighbour_messages(s.frame)
+        start = time.perf_counter()
+        self.tracker.fuse(inbox)
+        est = self.tracker.estimates()
+        self.cycle_ms = 1e3 * (computing + time.perf_counter() - start)
+        self.frame = s.frame
+        pub_estimates.put(encode_estimates(EstimatesMessage(
+            sender=self.camera_id, frame=s.frame, cycle_ms=self.cycle_ms, ids=est.ids,
+            global_ids=est.global_ids, x=est.x, P=est.P)))
+
+    def run(self, stop: Stop | None = None) -> int:
+        stop = stop or Stop()
+        site, me = self.site.name, self.camera_id
+        session = open_session(self.settings)
+        declared = []
+        try:
+            declared += [
+                session.declare_subscriber(keys.sensor(site, me),
+                                           lambda s: self._frames.put(s.payload.to_bytes())),
+                session.declare_subscriber(keys.control(site), self._on_control),
+                *(session.declare_subscriber(keys.tracks(site, n), self._on_tracks)
+                  for n in self.neighbours),
+            ]
+            pub_tracks = session.declare_publisher(keys.tracks(site, me))
+            pub_estimates = session.declare_publisher(keys.estimates(site, me))
+            declared += [pub_tracks, pub_estimates, session.declare_queryable(
+                keys.agent(site, me),
+                lambda q: q.reply(keys.agent(site, me), json.dumps(self.status()).encode()))]
+            # Announced last: whoever waits for this agent may now send to it.
+            declared.append(session.liveliness().declare_token(keys.agent(site, me)))
+            say(f"{me}: up, neighbours {', '.join(self.neighbours) or 'none'}")
+            while not stop:
+                try:
+                    data = self._frames.get(timeout=0.1)
+                except queue.Empty:
+                    if self._end_frames is not None and self.frame >= self._end_frames - 1:
+                        break
+                    continue
+                self._cycle(data, pub_tracks, pub_estimates)
+        finally:
+            for entity in reversed(declared):
+                entity.undeclare()
+            session.close()
+        say(f"{me}: done at frame {self.frame}")
+        return 0

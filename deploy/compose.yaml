@@ -1,0 +1,77 @@
+# The street scene (street-busy) as one container per device: a Zenoh router, the
+# simulator, three camera agents and the evaluator, all from one image.
+#
+#   docker compose -f deploy/compose.yaml up --build
+#
+# Paths are relative to this file: the build context `..` is the repository root.
+# The evaluator prints the metrics and writes /data/metrics.json (plus MOTChallenge
+# boxes and ground-plane CSVs) into the `results` volume; cameras, sim and evaluator
+# exit when the sequence ends, the router keeps running until `docker compose down`.
+
+name: ommatidia
+
+x-agent: &agent
+  image: ommatidia:latest
+  build:
+    context: ..
+    dockerfile: deploy/Dockerfile
+    args:
+      # e.g. TORCH_INDEX=https://download.pytorch.org/whl/cpu for a CPU-only image
+      TORCH_INDEX: ${TORCH_INDEX:-}
+  environment:
+    OMMATIDIA_CONNECT: tcp/router:7447
+    OMMATIDIA_MODE: client
+  depends_on:
+    router:
+      condition: service_healthy
+  restart: "no"
+
+services:
+  router:
+    image: ommatidia:latest
+    build:
+      context: ..
+      dockerfile: deploy/Dockerfile
+      args:
+        TORCH_INDEX: ${TORCH_INDEX:-}
+    command: ["router", "--listen", "tcp/0.0.0.0:7447", "--config", "/etc/ommatidia/router.json"]
+    volumes:
+      - ./zenoh/router.json:/etc/ommatidia/router.json:ro
+    ports:
+      # lets devices outside this host (e.g. systemd cameras) join; drop it to keep the
+      # mesh inside the compose network
+      - "7447:7447"
+    healthcheck:
+      # a client fails at once when no router answers: start the others only once it listens
+      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 1).close()"]
+      interval: 2s
+      timeout: 2s
+      retries: 30
+    restart: unless-stopped
+
+  evaluator:
+    <<: *agent
+    command: ["evaluate", "street-busy", "--json", "/data/metrics.json", "--out", "/data"]
+    volumes:
+      - results:/data
+
+  cam1:
+    <<: *agent
+    command: ["camera", "street-busy", "--id", "cam1", "--deadline-ms", "100"]
+
+  cam2:
+    <<: *agent
+    command: ["camera", "street-busy", "--id", "cam2", "--deadline-ms", "100"]
+
+  cam3:
+    <<: *agent
+    command: ["camera", "street-busy", "--id", "cam3", "--deadline-ms", "100"]
+
+  sim:
+    <<: *agent
+    # waits (up to --wait-agents seconds) for the evaluator and every camera, then
+    # steps frame by frame
+    command: ["sim", "street-busy", "--seed", "0", "--wait-agents", "120"]
+
+volumes:
+  results:

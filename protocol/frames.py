@@ -1,0 +1,251 @@
+r"""Messages between the simulator, the camera agents and the evaluator, and their codecs.
+
+Per frame the simulator sends each camera agent its detections (``SensorMessage``) and
+the evaluator the ground truth (``TruthMessage``); each agent reports its tracks to the
+evaluator (``EstimatesMessage``); ``ControlMessage`` starts and ends a run.  Models and
+wire follow the same rules as ``TrackerMessage`` (see ``protocol.fields`` and
+``protocol.wire``).  All float64 fields stay float64 on the wire, so an agent fed over
+the network sees bit for bit the numbers the in-process pipeline sees, and the
+evaluator scores exactly what the agent computed.
+
+Wire keys (every message also has ``k``, its kind, and ``v``, the schema version):
+
+==========  ====  ==================  ==========================================
+kind        key   field               encoding
+==========  ====  ==================  ==========================================
+sensor      c     camera_id           str
+\           f     frame               int
+\           t     time                float64
+\           fl    focal               float64
+\           cx    cx                  float64
+\           cy    cy                  float64
+\           w     width               int
+\           h     height              int
+\           R     rotation            bin, 3 x 3 x <f8
+\           o     position            bin, 3 x <f8
+\           d     depth               bin, n x <f8
+\           b     boxes               bin, n x 4 x <f8
+\           D     feature length D    int (an empty array could not imply it)
+\           x     features            bin, n x D x <f4
+truth       f     frame               int
+\           t     time                float64
+\           i     ids                 bin, m x <i8
+\           p     positions           bin, m x 3 x <f8
+\           vel   velocities          bin, m x 2 x <f8
+\           hd    headings            bin, m x <f8
+\           r     radii               bin, m x <f8
+\           h     heights             bin, m x <f8
+\           c     classes             bin, m x <i8
+estimates   s     sender              str
+\           f     frame               int
+\           c     cycle_ms            float64
+\           i     ids                 bin, n x <i8
+\           g     global_ids          bin, n x <i8
+\           x     x                   bin, n x 7 x <f8
+\           P     P                   bin, n x 28 x <f8 (row-major upper triangle)
+control     e     event               str, ``"start"`` or ``"end"``
+\           n     frames              int
+\           r     seed                int
+==========  ====  ==================  ==========================================
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import field_validator
+
+from protocol.fields import (
+    Array,
+    Count,
+    Name,
+    NonNegativeReal,
+    Positive,
+    PositiveReal,
+    Real,
+    WireModel,
+)
+from protocol.messages import STATE_DIM
+from protocol.wire import MAX_MESSAGE_BYTES, Blob, Dim, Layout, Scalar
+
+ROTATION_ATOL = 1e-6
+"""Allowed deviation of R^T R from the identity: far above float64 rounding of a
+rotation built from angles, far below anything that is not a rotation."""
+
+
+class SensorMessage(WireModel):
+    """One camera's detections at one frame, with the camera's pose and intrinsics
+    (simulator -> that camera's agent)."""
+
+    camera_id: Name
+    frame: Count
+    time: Real
+    """Seconds since the start of the run."""
+    focal: PositiveReal
+    """Focal length in pixels."""
+    cx: Real
+    cy: Real
+    width: Positive
+    height: Positive
+    rotation: Annotated[np.ndarray, Array(np.float64, (3, 3))]
+    """Camera-to-world rotation, orthonormal with determinant +1."""
+    position: Annotated[np.ndarray, Array(np.float64, (3,))]
+    """Camera centre in world coordinates (metres)."""
+    boxes: Annotated[np.ndarray, Array(np.float64, ("n", 4))]
+    """x1, y1, x2, y2 in pixels."""
+    depth: Annotated[np.ndarray, Array(np.float64, ("n",))]
+    """Noisy foot-point depth in metres; noise may make it negative."""
+    features: Annotated[np.ndarray, Array(np.float32, ("n", "D"))]
+    """Appearance features of each detection."""
+
+    def __len__(self) -> int:
+        return int(self.depth.shape[0])
+
+    @field_validator("rotation")
+    @classmethod
+    def _check_rotation(cls, rotation: np.ndarray) -> np.ndarray:
+        with np.errstate(over="ignore", invalid="ignore"):  # huge entries: inf, refused below
+            gram = rotation.T @ rotation
+        if not np.allclose(gram, np.eye(3), rtol=0, atol=ROTATION_ATOL):
+            raise ValueError("rotation: not orthonormal")
+        if np.linalg.det(rotation) <= 0:
+            raise ValueError("rotation: determinant is not +1 (a reflection)")
+        return rotation
+
+
+class TruthMessage(WireModel):
+    """Where everyone is at one frame (simulator -> evaluator)."""
+
+    frame: Count
+    time: Real
+    ids: Annotated[np.ndarray, Array(np.int64, ("m",), unique="person ids")]
+    positions: Annotated[np.ndarray, Array(np.float64, ("m", 3))]
+    """Base centres in world coordinates (metres)."""
+    velocities: Annotated[np.ndarray, Array(np.float64, ("m", 2))]
+    """Ground-plane velocity (m/s)."""
+    headings: Annotated[np.ndarray, Array(np.float64, ("m",))]
+    """Radians, counter-clockwise from world +x."""
+    radii: Annotated[np.ndarray, Array(np.float64, ("m",), non_negative=True)]
+    heights: Annotated[np.ndarray, Array(np.float64, ("m",), non_negative=True)]
+    classes: Annotated[np.ndarray, Array(np.int64, ("m",), non_negative=True)]
+    """Attribute class of each person."""
+
+    def __len__(self) -> int:
+        return int(self.ids.shape[0])
+
+
+class EstimatesMessage(WireModel):
+    """What one camera agent reports for this frame (agent -> evaluator)."""
+
+    sender: Name
+    frame: Count
+    cycle_ms: NonNegativeReal
+    """Wall-clock time the agent spent on this frame."""
+    ids: Annotated[np.ndarray, Array(np.int64, ("n",), unique="local tracker ids")]
+    global_ids: Annotated[np.ndarray, Array(np.int64, ("n",))]
+    """Consensus id of each tracker: what the evaluator scores identity on."""
+    x: Annotated[np.ndarray, Array(np.float64, ("n", STATE_DIM))]
+    """Filtered state (x, y, z, w, h, vx, vy)."""
+    P: Annotated[np.ndarray, Array(np.float64, ("n", STATE_DIM, STATE_DIM), symmetric=True)]
+    """State covariance, exactly symmetric."""
+
+    def __len__(self) -> int:
+        return int(self.ids.shape[0])
+
+
+class ControlMessage(WireModel):
+    """Starts or ends a run (simulator -> everyone)."""
+
+    event: Literal["start", "end"]
+    frames: Count
+    """Number of frames in the run."""
+    seed: Count
+    """Seed of the run, so every participant can log which run it took part in."""
+
+
+_SENSOR = Layout(
+    SensorMessage,
+    "sensor",
+    Scalar("c", "camera_id", str),
+    Scalar("f", "frame", int),
+    Scalar("t", "time", float),
+    Scalar("fl", "focal", float),
+    Scalar("cx", "cx", float),
+    Scalar("cy", "cy", float),
+    Scalar("w", "width", int),
+    Scalar("h", "height", int),
+    Blob("R", "rotation"),
+    Blob("o", "position"),
+    Blob("d", "depth"),
+    Blob("b", "boxes"),
+    Dim("D", "D"),
+    Blob("x", "features"),
+)
+_TRUTH = Layout(
+    TruthMessage,
+    "truth",
+    Scalar("f", "frame", int),
+    Scalar("t", "time", float),
+    Blob("i", "ids"),
+    Blob("p", "positions"),
+    Blob("vel", "velocities"),
+    Blob("hd", "headings"),
+    Blob("r", "radii"),
+    Blob("h", "heights"),
+    Blob("c", "classes"),
+)
+_ESTIMATES = Layout(
+    EstimatesMessage,
+    "estimates",
+    Scalar("s", "sender", str),
+    Scalar("f", "frame", int),
+    Scalar("c", "cycle_ms", float),
+    Blob("i", "ids"),
+    Blob("g", "global_ids"),
+    Blob("x", "x"),
+    Blob("P", "P"),
+)
+_CONTROL = Layout(
+    ControlMessage,
+    "control",
+    Scalar("e", "event", str),
+    Scalar("n", "frames", int),
+    Scalar("r", "seed", int),
+)
+
+
+def encode_sensor(msg: SensorMessage) -> bytes:
+    return _SENSOR.pack(msg)
+
+
+def decode_sensor(data: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> SensorMessage:
+    """Parse and validate a sensor message; raises ``ProtocolError`` and nothing else."""
+    return _SENSOR.decode(data, max_bytes)
+
+
+def encode_truth(msg: TruthMessage) -> bytes:
+    return _TRUTH.pack(msg)
+
+
+def decode_truth(data: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> TruthMessage:
+    """Parse and validate a truth message; raises ``ProtocolError`` and nothing else."""
+    return _TRUTH.decode(data, max_bytes)
+
+
+def encode_estimates(msg: EstimatesMessage) -> bytes:
+    return _ESTIMATES.pack(msg)
+
+
+def decode_estimates(data: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> EstimatesMessage:
+    """Parse and validate an estimates message; raises ``ProtocolError`` and nothing else."""
+    return _ESTIMATES.decode(data, max_bytes)
+
+
+def encode_control(msg: ControlMessage) -> bytes:
+    return _CONTROL.pack(msg)
+
+
+def decode_control(data: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> ControlMessage:
+    """Parse and validate a control message; raises ``ProtocolError`` and nothing else."""
+    return _CONTROL.decode(data, max_bytes)

@@ -1,0 +1,173 @@
+"""`ommatidia evaluate`: the evaluator service on the mesh.
+
+Subscribes (with wildcards: it is a service) to every camera's estimates and tracker
+messages, the ground truth and the simulator's control key, scores each frame once its
+truth and every camera's report are in, and at the end writes the same metrics and JSON
+as `ommatidia run` (the same :class:`services.evaluator.Evaluator` does the scoring).
+A camera that never reports a frame counts as reporting nobody, once the sequence has
+ended or the next frames have all arrived.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections import defaultdict
+
+import numpy as np
+
+from camera_agent.manager import TrackEstimates
+from protocol import (ProtocolError, decode, decode_control, decode_estimates, decode_truth,
+                      keys)
+from sim_bridge.publisher import EVALUATOR_ID
+from sim_bridge.site import Site
+
+from .evaluator import Evaluator
+from .mesh import MeshSettings, Stop, open_session, say
+from .pipeline import RunRecord
+
+#: How long after the end message missing reports are waited for.
+END_GRACE_S = 3.0
+
+
+def _estimates(msg) -> TrackEstimates:
+    return TrackEstimates(msg.ids, msg.global_ids, msg.x, msg.P)
+
+
+def _empty() -> TrackEstimates:
+    return TrackEstimates(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 7)),
+                          np.zeros((0, 7, 7)))
+
+
+class MeshEvaluator:
+    def __init__(self, site: Site, settings: MeshSettings, progress=None):
+        self.site, self.settings, self.progress = site, settings, progress
+        self.cameras = [c.id for c in site.cameras]
+        self.models = site.camera_models()
+        self.evaluator = Evaluator(site, self.cameras)
+        self.truth: dict[int, object] = {}
+        self.reports: dict[int, dict[str, TrackEstimates]] = defaultdict(dict)
+        self.cycle_ms: list[float] = []
+        self.track_bytes = self.track_count = self.dropped = 0
+        self.frames: int | None = None
+        self.seed = 0
+        self.ended_at: float | None = None
+        self.next_frame = 0
+        self.lock = threading.Condition()
+
+    # -- callbacks --------------------------------------------------------------------
+    def _guard(self, what: str, fn, data: bytes):
+        try:
+            return fn(data)
+        except ProtocolError as err:
+            self.dropped += 1
+            say(f"evaluator: dropped a {what} message: {err}")
+            return None
+
+    def on_truth(self, sample) -> None:
+        msg = self._guard("truth", decode_truth, sample.payload.to_bytes())
+        if msg is not None:
+            with self.lock:
+                self.truth[msg.frame] = msg
+                self.lock.notify_all()
+
+    def on_estimates(self, sample) -> None:
+        msg = self._guard("estimates", decode_estimates, sample.payload.to_bytes())
+        if msg is not None and msg.sender in self.models:
+            with self.lock:
+                self.reports[msg.frame][msg.sender] = _estimates(msg)
+                self.cycle_ms.append(msg.cycle_ms)
+                self.lock.notify_all()
+
+    def on_tracks(self, sample) -> None:
+        data = sample.payload.to_bytes()
+        msg = self._guard("tracker", decode, data)
+        if msg is not None:
+            self.track_bytes += len(data)
+            self.track_count += len(msg.ids)
+
+    def on_control(self, sample) -> None:
+        msg = self._guard("control", decode_control, sample.payload.to_bytes())
+        if msg is None:
+            return
+        with self.lock:
+            self.frames, self.seed = msg.frames, msg.seed
+            if msg.event == "end":
+                self.ended_at = time.monotonic()
+            self.lock.notify_all()
+
+    def status(self) -> dict:
+        return {"id": EVALUATOR_ID, "role": "evaluator", "site": self.site.name,
+                "frame": self.next_frame - 1, "cycle_ms": 0.0, "neighbours": [],
+                "dropped": self.dropped}
+
+    # -- scoring ----------------------------------------------------------------------
+    def _ready(self, k: int) -> bool:
+        """Frame k can be scored: its truth and every report are in, or reports for it
+        will not come any more (the sequence ended a while ago)."""
+        if k not in self.truth:
+            return False
+        if len(self.reports[k]) == len(self.cameras):
+            return True
+        return self.ended_at is not None and time.monotonic() - self.ended_at > END_GRACE_S
+
+    def _score_ready(self) -> None:
+        while self._ready(self.next_frame):
+            k = self.next_frame
+            reports = self.reports.pop(k)
+            est = {c: reports.get(c) or _empty() for c in self.cameras}
+            self.evaluator.add(k, self.truth.pop(k), self.models, est)
+            self.next_frame += 1
+            if self.progress and self.frames:
+                self.progress(self.next_frame, self.frames)
+
+    def _finished(self) -> bool:
+        return self.frames is not None and self.next_frame >= self.frames and self.ended_at is not None
+
+    def run(self, stop: Stop | None = None, idle_timeout_s: float | None = None) -> RunRecord:
+        stop = stop or Stop()
+        name = self.site.name
+        session = open_session(self.settings)
+        declared = []
+        wall = time.perf_counter()
+        try:
+            declared += [
+                session.declare_subscriber(keys.truth(name), self.on_truth),
+                session.declare_subscriber(keys.all_estimates(name), self.on_estimates),
+                session.declare_subscriber(keys.all_tracks(name), self.on_tracks),
+                session.declare_subscriber(keys.control(name), self.on_control),
+                session.declare_queryable(
+                    keys.agent(name, EVALUATOR_ID),
+                    lambda q: q.reply(keys.agent(name, EVALUATOR_ID),
+                                      json.dumps(self.status()).encode())),
+            ]
+            declared.append(session.liveliness().declare_token(keys.agent(name, EVALUATOR_ID)))
+            last_progress = time.monotonic()
+            with self.lock:
+                while not stop and not self._finished():
+                    before = self.next_frame
+                    self._score_ready()
+                    if self.next_frame != before:
+                        last_progress = time.monotonic()
+                    elif idle_timeout_s and time.monotonic() - last_progress > idle_timeout_s:
+                        say(f"evaluator: nothing new for {idle_timeout_s:.0f} s; scoring "
+                            f"the {self.next_frame} frames received")
+                        break
+                    self.lock.wait(0.2)
+        finally:
+            for entity in reversed(declared):
+                entity.undeclare()
+            session.close()
+        return self.record(time.perf_counter() - wall, interrupted=not self._finished())
+
+    def record(self, seconds: float, interrupted: bool) -> RunRecord:
+        ev = self.evaluator
+        cycle = float(np.mean(self.cycle_ms)) if self.cycle_ms else 0.0
+        rec = RunRecord(self.site, "collaborative", self.seed, ev.frames, ev.metrics(),
+                        {"total": 1e3 * seconds, "per_frame": 1e3 * seconds / max(ev.frames, 1),
+                         "camera_cycle": cycle},
+                        {"bytes_per_tracker": self.track_bytes / max(self.track_count, 1)},
+                        ev.camera_boxes, ev.truth_boxes, ev.network_rows, ev.truth_rows,
+                        interrupted=interrupted)
+        return rec

@@ -1,0 +1,136 @@
+"""Zenoh sessions for every process of the mesh: settings, opening, the router.
+
+Where a process connects comes from, in this order: command-line flags, the
+environment (``OMMATIDIA_CONNECT``, ``OMMATIDIA_LISTEN`` — comma-separated endpoints —
+and ``OMMATIDIA_MODE``), the site file's ``[mesh]`` table, and the default (a client of
+a router on ``tcp/127.0.0.1:7447``).  Scouting is always off: the defaults would listen
+on every interface and multicast, which a camera network on a shared LAN must not do.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+MODES = ("client", "peer")
+
+
+class MeshError(RuntimeError):
+    """A process could not join the mesh; the message says where and why."""
+
+
+@dataclass(frozen=True)
+class MeshSettings:
+    mode: str = "client"
+    connect: tuple[str, ...] = (DEFAULT_ENDPOINT,)
+    listen: tuple[str, ...] = ()
+
+    def zenoh_config(self) -> dict:
+        """The JSON5 configuration of a session with these settings."""
+        config: dict = {"mode": self.mode,
+                        # reconnect within about a second after a router restart
+                        "connect": {"endpoints": list(self.connect),
+                                    "retry": {"period_init_ms": 100, "period_max_ms": 500}},
+                        "scouting": {"multicast": {"enabled": False},
+                                     "gossip": {"enabled": False}}}
+        if self.listen:
+            config["listen"] = {"endpoints": list(self.listen)}
+        return config
+
+
+def _endpoints(text: str | None) -> tuple[str, ...] | None:
+    if text is None or not text.strip():
+        return None
+    return tuple(e.strip() for e in text.split(",") if e.strip())
+
+
+def resolve_settings(connect: str | None = None, mode: str | None = None,
+                     listen: str | None = None, site=None) -> MeshSettings:
+    """Flags, then environment, then the site's ``[mesh]`` table, then the default."""
+    spec = getattr(site, "mesh", None)
+    chosen_mode = (mode or os.environ.get("OMMATIDIA_MODE")
+                   or (spec.mode if spec else None) or "client")
+    if chosen_mode not in MODES:
+        raise MeshError(f"mesh mode must be one of {', '.join(MODES)}, got {chosen_mode!r}")
+    chosen_connect = (_endpoints(connect) or _endpoints(os.environ.get("OMMATIDIA_CONNECT"))
+                      or (tuple(spec.connect) if spec and spec.connect else None)
+                      or ((DEFAULT_ENDPOINT,) if chosen_mode == "client" else ()))
+    chosen_listen = (_endpoints(listen) or _endpoints(os.environ.get("OMMATIDIA_LISTEN"))
+                     or (tuple(spec.listen) if spec and spec.listen else None) or ())
+    return MeshSettings(chosen_mode, chosen_connect, chosen_listen)
+
+
+def open_session(settings: MeshSettings):
+    """A Zenoh session, or a :class:`MeshError` naming the endpoints when none answers
+    (a client fails at once when no router is reachable)."""
+    import zenoh
+    try:
+        return zenoh.open(zenoh.Config.from_json5(json.dumps(settings.zenoh_config())))
+    except Exception as err:  # zenoh raises ZError; say where we tried and why
+        raise MeshError(f"cannot join the mesh as {settings.mode} "
+                        f"(connect {', '.join(settings.connect) or '-'}, "
+                        f"listen {', '.join(settings.listen) or '-'}): {err}") from None
+
+
+def router_config(listen: str, config_file: str | None = None) -> dict:
+    """The router's configuration: ``config_file`` (JSON5 as JSON) if given, with the
+    listen endpoint from the flag; scouting off."""
+    config: dict = {}
+    if config_file:
+        path = Path(config_file)
+        try:
+            config = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise MeshError(f"{path}: file not found") from None
+        except json.JSONDecodeError as err:
+            raise MeshError(f"{path}: line {err.lineno}: {err.msg}") from None
+    config["mode"] = "router"
+    config["listen"] = {"endpoints": [listen]}
+    config.setdefault("scouting", {"multicast": {"enabled": False},
+                                   "gossip": {"enabled": False}})
+    return config
+
+
+class Stop:
+    """Set by SIGTERM / SIGINT so a process's loop can finish cleanly (undeclare, close
+    the session: without that a Zenoh process can hang at exit)."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: self.event.set())
+
+    def __bool__(self) -> bool:
+        return self.event.is_set()
+
+    def wait(self, seconds: float) -> bool:
+        return self.event.wait(seconds)
+
+
+def run_router(listen: str, config_file: str | None = None) -> int:
+    """`ommatidia router`: serve until SIGTERM / Ctrl-C."""
+    import zenoh
+    stop = Stop()
+    config = router_config(listen, config_file)
+    try:
+        session = zenoh.open(zenoh.Config.from_json5(json.dumps(config)))
+    except Exception as err:
+        raise MeshError(f"cannot start a router listening on {listen}: {err}") from None
+    print(f"router listening on {listen}", flush=True)
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        session.close()
+    return 0
+
+
+def say(text: str) -> None:
+    """A line for the operator, on stderr so stdout stays for results."""
+    print(text, file=sys.stderr, flush=True)

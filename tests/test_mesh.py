@@ -1,0 +1,210 @@
+"""The mesh end to end: a real Zenoh router and real agent processes on loopback."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+
+from protocol import TrackerMessage, encode, keys
+from services.mesh import MeshSettings, open_session, resolve_settings
+from services.status import agent_status
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def ommatidia(*args, env=None, **kw):
+    return subprocess.Popen([sys.executable, "-m", "services.cli", *args],
+                            env={**os.environ, **(env or {})}, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kw)
+
+
+@pytest.fixture
+def router():
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    proc = ommatidia("router", "--listen", endpoint)
+    give_up = time.monotonic() + 20
+    while time.monotonic() < give_up:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                break
+        time.sleep(0.05)
+    yield endpoint
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(10)
+
+
+def stop(*procs):
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
+def wait_alive(endpoint, site, ids, timeout=30):
+    session = open_session(MeshSettings(connect=(endpoint,)))
+    try:
+        give_up = time.monotonic() + timeout
+        while time.monotonic() < give_up:
+            rows = agent_status(session, site, 1.0)
+            if set(ids) <= {r["id"] for r in rows}:
+                return rows
+            time.sleep(0.2)
+        raise AssertionError(f"agents {ids} not up")
+    finally:
+        session.close()
+
+
+def test_up_reproduces_run_exactly(tmp_path):
+    mesh = subprocess.run([sys.executable, "-m", "services.cli", "up", "street-sparse",
+                           "--frames", "60", "--seed", "2", "--json", str(tmp_path / "up.json")],
+                          capture_output=True, text=True, timeout=240)
+    assert mesh.returncode == 0, mesh.stderr[-3000:]
+    local = subprocess.run([sys.executable, "-m", "services.cli", "run", "street-sparse",
+                            "--frames", "60", "--seed", "2", "--json",
+                            str(tmp_path / "run.json"), "--plot", "none", "--quiet"],
+                           capture_output=True, text=True, timeout=240)
+    assert local.returncode == 0, local.stderr
+    a = json.loads((tmp_path / "up.json").read_text())
+    b = json.loads((tmp_path / "run.json").read_text())
+    assert a["frames"] == b["frames"] == 60 and a["seed"] == 2
+    assert a["tracking"] == b["tracking"]
+
+
+def test_agents_hear_only_their_neighbours_and_survive_bad_bytes(router):
+    # cam1's only neighbour in the street's chain is cam2; cam3 is two hops away.
+    cam1 = ommatidia("camera", "street-sparse", "--id", "cam1", "--connect", router)
+    try:
+        wait_alive(router, "street-sparse", ["cam1"])
+        session = open_session(MeshSettings(connect=(router,)))
+        try:
+            for sender in ("cam2", "cam3"):
+                msg = TrackerMessage.empty(sender, 0, 0.0)
+                session.put(keys.tracks("street-sparse", sender), encode(msg))
+            session.put(keys.tracks("street-sparse", "cam2"), b"\x93garbage")
+            # a message whose sender is not the key's owner is refused too
+            session.put(keys.tracks("street-sparse", "cam2"),
+                        encode(TrackerMessage.empty("cam3", 1, 0.25)))
+            time.sleep(1.0)
+            rows = agent_status(session, "street-sparse", 2.0)
+        finally:
+            session.close()
+        info = next(r for r in rows if r["id"] == "cam1")
+        assert info["role"] == "camera" and info["neighbours"] == ["cam2"]
+        assert info["received"] == {"cam2": 1}
+        assert info["dropped"] == 2
+        assert cam1.poll() is None  # still running
+    finally:
+        stop(cam1)
+    assert cam1.returncode == 0, cam1.stderr.read()
+
+
+def test_a_missing_camera_never_blocks_the_others(router, tmp_path):
+    env = {"OMMATIDIA_CONNECT": router}
+    evaluator = ommatidia("evaluate", "street-sparse", "--json", str(tmp_path / "m.json"),
+                          "--quiet", env=env)
+    cams = [ommatidia("camera", "street-sparse", "--id", c, "--deadline-ms", "50", env=env)
+            for c in ("cam1", "cam2")]  # cam3 never comes
+    wait_alive(router, "street-sparse", ["cam1", "cam2", "evaluator"])
+    sim = ommatidia("sim", "street-sparse", "--frames", "20", "--wait-agents", "1",
+                    "--step-timeout", "0.3", env=env)
+    try:
+        assert sim.wait(120) == 0, sim.stderr.read()
+        assert evaluator.wait(60) == 0, evaluator.stderr.read()
+    finally:
+        stop(sim, evaluator, *cams)
+    data = json.loads((tmp_path / "m.json").read_text())
+    assert data["frames"] == 20
+    per_cam = data["tracking"]["image_plane"]["per_camera"]
+    assert per_cam["cam1"]["mota"] > 50 and per_cam["cam3"]["num_matches"] == 0
+
+
+def test_up_stops_everything_when_a_child_dies():
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "street-sparse",
+                             "--port", str(free_port())], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        pattern = "services.cli camera street-sparse --id cam2"
+        give_up = time.monotonic() + 60
+        pid = None
+        while pid is None and time.monotonic() < give_up:
+            out = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True).stdout
+            pid = int(out.split()[0]) if out.split() else None
+            time.sleep(0.2)
+        assert pid, "camera agent never started"
+        time.sleep(2.0)
+        os.kill(pid, signal.SIGKILL)
+        code = proc.wait(60)
+        err = proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert code != 0 and "cam2 exited" in err
+    time.sleep(0.5)
+    left = subprocess.run(["pgrep", "-f", "services.cli .* street-sparse"], capture_output=True,
+                          text=True).stdout.split()
+    assert left == [], f"orphans: {left}"
+
+
+def test_settings_come_from_flags_then_environment_then_site(monkeypatch):
+    from sim_bridge.site import load_site
+    site = load_site("street")
+    assert resolve_settings(site=site).connect == ("tcp/127.0.0.1:7447",)
+    monkeypatch.setenv("OMMATIDIA_CONNECT", "tcp/127.0.0.1:1111,tcp/127.0.0.1:2222")
+    assert resolve_settings(site=site).connect == ("tcp/127.0.0.1:1111", "tcp/127.0.0.1:2222")
+    assert resolve_settings("tcp/127.0.0.1:3333", site=site).connect == ("tcp/127.0.0.1:3333",)
+    monkeypatch.setenv("OMMATIDIA_MODE", "peer")
+    assert resolve_settings(site=site).mode == "peer"
+    assert resolve_settings(mode="client", site=site).mode == "client"
+
+
+def test_no_router_is_a_clear_error():
+    res = subprocess.run([sys.executable, "-m", "services.cli", "status", "--connect",
+                          f"tcp/127.0.0.1:{free_port()}"], capture_output=True, text=True,
+                         timeout=60)
+    assert res.returncode == 1
+    assert "cannot join the mesh" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_keys_refuse_ids_that_would_break_the_key_space():
+    assert keys.tracks("street", "cam1") == "ommatidia/street/tracks/cam1"
+    with pytest.raises(ValueError, match="cannot be part of a key"):
+        keys.tracks("street", "cam/1")
+    with pytest.raises(ValueError):
+        keys.sensor("st*", "cam1")
+
+
+def test_tracker_messages_are_compact_on_real_data():
+    from protocol import as_json_bytes
+    from camera_agent.manager import CameraTracker
+    from sim_bridge.site import load_site
+    from sim_bridge.world import World
+    site = load_site("street-busy")
+    world = World(site, 0, 30)
+    trackers = {c: CameraTracker(c) for c in world.cameras}
+    packed = as_json = 0
+    for _ in range(30):
+        truth, sensed = world.step()
+        for c, s in sensed.items():
+            trackers[c].observe(truth.frame, truth.time, s.camera, s.boxes, s.depth, s.features)
+        msgs = {c: t.outgoing() for c, t in trackers.items()}
+        for m in msgs.values():
+            if not m.appearance:  # appearance blobs would flatter the ratio
+                packed += len(encode(m))
+                as_json += len(as_json_bytes(m))
+        for c, t in trackers.items():
+            t.fuse([msgs[n] for n in site.neighbours_of(c)])
+    assert as_json >= 3 * packed
