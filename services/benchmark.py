@@ -102,7 +102,6 @@ def mesh_latency(site_path: Path, frames: int) -> dict:
     fused output, against the in-process tracking time of the same frames."""
     import re
     import subprocess
-    import sys
 
     from .up import free_port, ommatidia, stop_all, wait_for_port, Child
 
