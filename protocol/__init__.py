@@ -4,7 +4,7 @@
 Pure data and bytes: this package knows nothing of the transport (Zenoh) or of files.
 """
 
-from protocol.codec import as_json_bytes, decode, encode
+from protocol.codec import as_json_bytes, decode, encode, tracker_count
 from protocol.fields import MAX_CAMERAS, SCHEMA_VERSION, ProtocolError
 from protocol.frames import (
     ControlMessage,
@@ -52,5 +52,6 @@ __all__ = [
     "encode_sensor",
     "encode_truth",
     "symmetric_from_upper",
+    "tracker_count",
     "upper_triangle",
 ]

@@ -120,6 +120,16 @@ def decode(data: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> TrackerMessage:
     return build(TrackerMessage, fields)
 
 
+def tracker_count(data: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> int:
+    """How many trackers a message carries, from its header and ids alone.
+
+    For services that only count (bytes per tracker): a full ``decode`` validates every
+    field, which costs ten times more, and on a busy mesh those services share the CPU
+    with the agents.  Raises ``ProtocolError`` for anything that is not a tracker message."""
+    reader = WireReader(data, "tracker", _LAYOUT.names, max_bytes)
+    return len(reader.blob("i", "<i8", (None,)))
+
+
 def as_json_bytes(msg: TrackerMessage) -> bytes:
     """The same content as ``encode`` in compact JSON with lists of numbers.
 

@@ -1,11 +1,11 @@
 """`ommatidia evaluate`: the evaluator service on the mesh.
 
 Subscribes (with wildcards: it is a service) to every camera's estimates and tracker
-messages, the ground truth and the simulator's control key, scores each frame once its
-truth and every camera's report are in, and at the end writes the same metrics and JSON
+messages, the ground truth and the simulator's control key, collects them while the
+sequence runs, and at the end scores every frame and writes the same metrics and JSON
 as `ommatidia run` (the same :class:`services.evaluator.Evaluator` does the scoring).
-A camera that never reports a frame counts as reporting nobody, once the sequence has
-ended or the next frames have all arrived.
+Scoring waits for the end so that the evaluator takes no CPU from the agents while they
+run.  A camera that never reports a frame counts as reporting nobody.
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ from collections import defaultdict
 import numpy as np
 
 from camera_agent.manager import TrackEstimates
-from protocol import (ProtocolError, decode, decode_control, decode_estimates, decode_truth,
-                      keys)
+from protocol import (ProtocolError, decode_control, decode_estimates, decode_truth, keys,
+                      tracker_count)
 from sim_bridge.publisher import EVALUATOR_ID
 from sim_bridge.site import Site
 
@@ -53,7 +53,6 @@ class MeshEvaluator:
         self.frames: int | None = None
         self.seed = 0
         self.ended_at: float | None = None
-        self.next_frame = 0
         self.lock = threading.Condition()
 
     # -- callbacks --------------------------------------------------------------------
@@ -82,10 +81,10 @@ class MeshEvaluator:
 
     def on_tracks(self, sample) -> None:
         data = sample.payload.to_bytes()
-        msg = self._guard("tracker", decode, data)
-        if msg is not None:
+        count = self._guard("tracker", tracker_count, data)
+        if count is not None:
             self.track_bytes += len(data)
-            self.track_count += len(msg.ids)
+            self.track_count += count
 
     def on_control(self, sample) -> None:
         msg = self._guard("control", decode_control, sample.payload.to_bytes())
@@ -99,31 +98,26 @@ class MeshEvaluator:
 
     def status(self) -> dict:
         return {"id": EVALUATOR_ID, "role": "evaluator", "site": self.site.name,
-                "frame": self.next_frame - 1, "cycle_ms": 0.0, "neighbours": [],
+                "frame": max(self.truth, default=-1), "cycle_ms": 0.0, "neighbours": [],
                 "dropped": self.dropped}
 
-    # -- scoring ----------------------------------------------------------------------
-    def _ready(self, k: int) -> bool:
-        """Frame k can be scored: its truth and every report are in, or reports for it
-        will not come any more (the sequence ended a while ago)."""
-        if k not in self.truth:
-            return False
-        if len(self.reports[k]) == len(self.cameras):
-            return True
-        return self.ended_at is not None and time.monotonic() - self.ended_at > END_GRACE_S
-
-    def _score_ready(self) -> None:
-        while self._ready(self.next_frame):
-            k = self.next_frame
-            reports = self.reports.pop(k)
-            est = {c: reports.get(c) or _empty() for c in self.cameras}
-            self.evaluator.add(k, self.truth.pop(k), self.models, est)
-            self.next_frame += 1
-            if self.progress and self.frames:
-                self.progress(self.next_frame, self.frames)
+    # -- collecting, then scoring -------------------------------------------------------
+    def _complete(self) -> int:
+        """Frames so far whose truth and every camera's report are in."""
+        return sum(1 for k in self.truth if len(self.reports.get(k, {})) == len(self.cameras))
 
     def _finished(self) -> bool:
-        return self.frames is not None and self.next_frame >= self.frames and self.ended_at is not None
+        """The sequence has ended and every report is in, or the grace time is over."""
+        if self.ended_at is None or self.frames is None:
+            return False
+        return (self._complete() >= self.frames
+                or time.monotonic() - self.ended_at > END_GRACE_S)
+
+    def _score(self) -> None:
+        for k in sorted(self.truth):
+            reports = self.reports.get(k, {})
+            est = {c: reports.get(c) or _empty() for c in self.cameras}
+            self.evaluator.add(k, self.truth[k], self.models, est)
 
     def run(self, stop: Stop | None = None, idle_timeout_s: float | None = None) -> RunRecord:
         stop = stop or Stop()
@@ -143,23 +137,26 @@ class MeshEvaluator:
                                       json.dumps(self.status()).encode())),
             ]
             declared.append(session.liveliness().declare_token(keys.agent(name, EVALUATOR_ID)))
-            last_progress = time.monotonic()
+            last_change, seen = time.monotonic(), -1
             with self.lock:
                 while not stop and not self._finished():
-                    before = self.next_frame
-                    self._score_ready()
-                    if self.next_frame != before:
-                        last_progress = time.monotonic()
-                    elif idle_timeout_s and time.monotonic() - last_progress > idle_timeout_s:
-                        say(f"evaluator: nothing new for {idle_timeout_s:.0f} s; scoring "
-                            f"the {self.next_frame} frames received")
-                        break
                     self.lock.wait(0.2)
+                    done = self._complete()
+                    if done != seen:
+                        last_change, seen = time.monotonic(), done
+                        if self.progress and self.frames:
+                            self.progress(min(done, self.frames), self.frames)
+                    elif idle_timeout_s and time.monotonic() - last_change > idle_timeout_s:
+                        say(f"evaluator: nothing new for {idle_timeout_s:.0f} s; scoring "
+                            f"the {len(self.truth)} frames received")
+                        break
         finally:
             for entity in reversed(declared):
                 entity.undeclare()
             session.close()
-        return self.record(time.perf_counter() - wall, interrupted=not self._finished())
+        finished = self._finished()
+        self._score()
+        return self.record(time.perf_counter() - wall, interrupted=not finished)
 
     def record(self, seconds: float, interrupted: bool) -> RunRecord:
         ev = self.evaluator

@@ -208,3 +208,58 @@ def test_tracker_messages_are_compact_on_real_data():
         for c, t in trackers.items():
             t.fuse([msgs[n] for n in site.neighbours_of(c)])
     assert as_json >= 3 * packed
+
+
+def test_realtime_mode_runs_on_the_clock(router, tmp_path):
+    env = {"OMMATIDIA_CONNECT": router}
+    evaluator = ommatidia("evaluate", "street-sparse", "--json", str(tmp_path / "m.json"),
+                          "--quiet", env=env)
+    cams = [ommatidia("camera", "street-sparse", "--id", c, "--realtime", env=env)
+            for c in ("cam1", "cam2", "cam3")]
+    rows = wait_alive(router, "street-sparse", ["cam1", "cam2", "cam3", "evaluator"])
+    assert {r["mode"] for r in rows if r["role"] == "camera"} == {"realtime"}
+    started = time.monotonic()
+    sim = ommatidia("sim", "street-sparse", "--frames", "16", "--realtime", env=env)
+    try:
+        assert sim.wait(120) == 0, sim.stderr.read()
+        # 16 frames at the site's 4 Hz: about 4 s, not as fast as the agents can go
+        assert time.monotonic() - started >= 3.5
+        assert evaluator.wait(60) == 0, evaluator.stderr.read()
+    finally:
+        stop(sim, evaluator, *cams)
+    data = json.loads((tmp_path / "m.json").read_text())
+    assert data["frames"] == 16
+    assert data["tracking"]["image_plane"]["median"]["mota"] > 50
+
+
+def test_status_command_lists_live_agents(router):
+    cam = ommatidia("camera", "street-sparse", "--id", "cam2", "--connect", router)
+    try:
+        wait_alive(router, "street-sparse", ["cam2"])
+        res = subprocess.run([sys.executable, "-m", "services.cli", "status", "--connect",
+                              router], capture_output=True, text=True, timeout=60)
+    finally:
+        stop(cam)
+    assert res.returncode == 0, res.stderr
+    line = next(l for l in res.stdout.splitlines() if " cam2 " in l)
+    assert "camera" in line and "cam1, cam3" in line
+
+
+def test_ctrl_c_on_up_scores_what_arrived_and_leaves_no_orphans(tmp_path):
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "street-crowd",
+                             "--json", str(tmp_path / "m.json")], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(10.0)
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert code == 130, proc.stderr.read()[-2000:]
+    data = json.loads((tmp_path / "m.json").read_text())
+    assert data["interrupted"] is True and 0 < data["frames"] < 500
+    time.sleep(0.5)
+    left = subprocess.run(["pgrep", "-f", "services.cli .* street-crowd"], capture_output=True,
+                          text=True).stdout.split()
+    assert left == [], f"orphans: {left}"
