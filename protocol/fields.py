@@ -44,7 +44,8 @@ array in the wire format, and the decoder's array-length limit is this number: a
 hostile message of nested array headers then cannot make the unpacker preallocate more
 than a few MiB before it reaches its depth limit."""
 
-_INT64 = np.iinfo(np.int64)
+# plain ints: np.iinfo's min/max are properties, costly on a per-entry hot path
+_INT64_MIN, _INT64_MAX = int(np.iinfo(np.int64).min), int(np.iinfo(np.int64).max)
 
 
 class ProtocolError(ValueError):
@@ -67,13 +68,15 @@ def as_int(value: Any, what: str) -> int:
 
     Bools and floats are refused rather than coerced: a float id or frame means the
     sender mixed up fields, and silently truncating it would hide that."""
+    if type(value) is int and _INT64_MIN <= value <= _INT64_MAX:
+        return value  # the common case (ids decoded from int64 blobs), checked cheaply
     if isinstance(value, (bool, np.bool_)):
         raise ValueError(f"{what}: expected an integer, got bool")
     try:
         result = operator.index(value)
     except TypeError:
         raise ValueError(f"{what}: expected an integer, got {type(value).__name__}") from None
-    if not _INT64.min <= result <= _INT64.max:
+    if not _INT64_MIN <= result <= _INT64_MAX:
         raise ValueError(f"{what}: {result} does not fit in int64")
     return result
 
