@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import queue
+import sys
 import threading
 import time
 from collections import defaultdict
@@ -125,6 +126,9 @@ class CameraAgent:
     def run(self, stop: Stop | None = None) -> int:
         stop = stop or Stop()
         site, me = self.site.name, self.camera_id
+        # Zenoh delivers on its own threads, which need the GIL to hand us a sample;
+        # Python's default 5 ms switch interval would add up to that much per message.
+        sys.setswitchinterval(0.0005)
         session = open_session(self.settings)
         declared = []
         try:

@@ -19,6 +19,7 @@ from protocol.frames import (
     encode_estimates,
     encode_sensor,
     encode_truth,
+    estimates_origin,
 )
 from protocol.messages import STATE_DIM, TrackerMessage
 from protocol.wire import (
@@ -51,6 +52,7 @@ __all__ = [
     "encode_estimates",
     "encode_sensor",
     "encode_truth",
+    "estimates_origin",
     "symmetric_from_upper",
     "tracker_count",
     "upper_triangle",

@@ -67,7 +67,7 @@ from protocol.fields import (
     WireModel,
 )
 from protocol.messages import STATE_DIM
-from protocol.wire import MAX_MESSAGE_BYTES, Blob, Dim, Layout, Scalar
+from protocol.wire import MAX_MESSAGE_BYTES, Blob, Dim, Layout, Scalar, WireReader
 
 ROTATION_ATOL = 1e-6
 """Allowed deviation of R^T R from the identity: far above float64 rounding of a
@@ -240,6 +240,14 @@ def encode_estimates(msg: EstimatesMessage) -> bytes:
 def decode_estimates(data: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> EstimatesMessage:
     """Parse and validate an estimates message; raises ``ProtocolError`` and nothing else."""
     return _ESTIMATES.decode(data, max_bytes)
+
+
+def estimates_origin(data: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> tuple[str, int]:
+    """(sender, frame) of an estimates message from its header alone, for the
+    simulator's pacing, which must not spend a full validating decode per camera per
+    frame on the agents' CPU; raises ``ProtocolError`` like the decoders."""
+    reader = WireReader(data, _ESTIMATES.kind, _ESTIMATES.names, max_bytes)
+    return reader.typed("s", str), reader.typed("f", int)
 
 
 def encode_control(msg: ControlMessage) -> bytes:

@@ -18,8 +18,8 @@ from collections import defaultdict
 import numpy as np
 
 from camera_agent.manager import TrackEstimates
-from protocol import (ProtocolError, decode_control, decode_estimates, decode_truth, keys,
-                      tracker_count)
+from protocol import (ProtocolError, decode_control, decode_estimates, decode_truth,
+                      estimates_origin, keys, tracker_count)
 from sim_bridge.publisher import EVALUATOR_ID
 from sim_bridge.site import Site
 
@@ -47,7 +47,7 @@ class MeshEvaluator:
         self.models = site.camera_models()
         self.evaluator = Evaluator(site, self.cameras)
         self.truth: dict[int, object] = {}
-        self.reports: dict[int, dict[str, TrackEstimates]] = defaultdict(dict)
+        self.reports: dict[int, dict[str, bytes]] = defaultdict(dict)  # undecoded
         self.cycle_ms: list[float] = []
         self.track_bytes = self.track_count = self.dropped = 0
         self.frames: int | None = None
@@ -72,11 +72,12 @@ class MeshEvaluator:
                 self.lock.notify_all()
 
     def on_estimates(self, sample) -> None:
-        msg = self._guard("estimates", decode_estimates, sample.payload.to_bytes())
-        if msg is not None and msg.sender in self.models:
+        # Only the header now: the full decode waits for the end, off the agents' CPU.
+        data = sample.payload.to_bytes()
+        origin = self._guard("estimates", estimates_origin, data)
+        if origin is not None and origin[0] in self.models:
             with self.lock:
-                self.reports[msg.frame][msg.sender] = _estimates(msg)
-                self.cycle_ms.append(msg.cycle_ms)
+                self.reports[origin[1]][origin[0]] = data
                 self.lock.notify_all()
 
     def on_tracks(self, sample) -> None:
@@ -113,10 +114,17 @@ class MeshEvaluator:
         return (self._complete() >= self.frames
                 or time.monotonic() - self.ended_at > END_GRACE_S)
 
+    def _report(self, data: bytes | None) -> TrackEstimates:
+        msg = self._guard("estimates", decode_estimates, data) if data is not None else None
+        if msg is None:
+            return _empty()
+        self.cycle_ms.append(msg.cycle_ms)
+        return _estimates(msg)
+
     def _score(self) -> None:
         for k in sorted(self.truth):
             reports = self.reports.get(k, {})
-            est = {c: reports.get(c) or _empty() for c in self.cameras}
+            est = {c: self._report(reports.get(c)) for c in self.cameras}
             self.evaluator.add(k, self.truth[k], self.models, est)
 
     def run(self, stop: Stop | None = None, idle_timeout_s: float | None = None) -> RunRecord:

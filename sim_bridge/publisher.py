@@ -10,13 +10,14 @@ rate whatever the agents do.
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 
 import numpy as np
 
-from protocol import (ControlMessage, ProtocolError, SensorMessage, TruthMessage, decode_estimates,
-                      encode_control, encode_sensor, encode_truth, keys)
+from protocol import (ControlMessage, ProtocolError, SensorMessage, TruthMessage,
+                      encode_control, encode_sensor, encode_truth, estimates_origin, keys)
 from services.mesh import MeshSettings, Stop, open_session, say
 
 from .site import Site
@@ -58,6 +59,7 @@ def run_sim(site: Site, seed: int, frames: int | None, settings: MeshSettings,
             wait_agents_s: float = 60.0, step_timeout_s: float = 5.0, realtime: bool = False,
             stop: Stop | None = None) -> int:
     stop = stop or Stop()
+    sys.setswitchinterval(0.0005)  # see camera_agent.agent: samples arrive on other threads
     world = World(site, seed, frames)
     name, cams = site.name, list(world.cameras)
     session = open_session(settings)
@@ -67,11 +69,11 @@ def run_sim(site: Site, seed: int, frames: int | None, settings: MeshSettings,
 
     def on_estimates(sample) -> None:
         try:
-            est = decode_estimates(sample.payload.to_bytes())
+            sender, frame = estimates_origin(sample.payload.to_bytes())
         except ProtocolError:  # a bad message is the evaluator's to report, not ours
             return
         with changed:
-            reported.setdefault(est.frame, set()).add(est.sender)
+            reported.setdefault(frame, set()).add(sender)
             changed.notify_all()
 
     declared = [session.declare_subscriber(keys.all_estimates(name), on_estimates)]

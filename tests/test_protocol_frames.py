@@ -306,3 +306,13 @@ def test_random_byte_flips(kind):
         except ProtocolError:
             continue
         assert type(result) is type(make(3))
+
+
+def test_estimates_origin_reads_sender_and_frame_and_rejects_other_kinds():
+    from protocol import encode_estimates, encode_truth, estimates_origin
+    msg = make_estimates(3)
+    assert estimates_origin(encode_estimates(msg)) == (msg.sender, msg.frame)
+    with pytest.raises(ProtocolError, match="got truth"):
+        estimates_origin(encode_truth(make_truth(2)))
+    with pytest.raises(ProtocolError):
+        estimates_origin(b"\x00\x01")
