@@ -103,30 +103,21 @@ def mesh_latency(site_path: Path, frames: int) -> dict:
     import re
     import subprocess
 
-    from .up import free_port, ommatidia, stop_all, wait_for_port, Child
+    from .up import LocalMesh
 
     site = load_site(site_path)
-    port = free_port()
-    env = {**__import__("os").environ, "OMMATIDIA_CONNECT": f"tcp/127.0.0.1:{port}"}
-    children = []
-
-    def start(name, *args, capture=False):
-        proc = subprocess.Popen(ommatidia(*args), env=env, stdout=subprocess.DEVNULL,
-                                stderr=subprocess.PIPE if capture else subprocess.DEVNULL,
-                                text=True)
-        children.append(Child(name, proc))
-        return proc
-
+    mesh = LocalMesh()
     try:
-        router = start("router", "router", "--listen", f"tcp/127.0.0.1:{port}")
-        wait_for_port(port, router, 20)
-        start("evaluator", "evaluate", str(site_path), "--quiet")
+        if mesh.start_router() is None:
+            raise RuntimeError(f"the router did not come up on {mesh.endpoint}")
+        mesh.start("evaluator", "evaluate", str(site_path), "--quiet")
         for cam in site.cameras:
-            start(cam.id, "camera", str(site_path), "--id", cam.id, "--deadline-ms", "2000")
-        sim = start("sim", "sim", str(site_path), "--frames", str(frames), capture=True)
-        _, err = sim.communicate(timeout=600)
+            mesh.start(cam.id, "camera", str(site_path), "--id", cam.id, "--deadline-ms", "2000")
+        sim = mesh.start("sim", "sim", str(site_path), "--frames", str(frames),
+                         stderr=subprocess.PIPE)
+        _, err = sim.proc.communicate(timeout=600)
     finally:
-        stop_all(children)
+        mesh.stop()
     found = re.search(r"median ([\d.]+) ms, p95 ([\d.]+) ms", err)
     if not found:
         raise RuntimeError(f"no latency line from the simulator: {err[-500:]}")

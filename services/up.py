@@ -64,43 +64,58 @@ def stop_all(children: list[Child], grace: float = 5.0) -> None:
             child.proc.wait()
 
 
+class LocalMesh:
+    """A router on a loopback port and the `ommatidia` processes started against it;
+    used by `up` and by the mesh benchmark."""
+
+    def __init__(self, port: int | None = None):
+        self.port = port or free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.env = {**os.environ, "OMMATIDIA_CONNECT": self.endpoint,
+                    "OMMATIDIA_MODE": "client", "PYTHONUNBUFFERED": "1"}
+        self.children: list[Child] = []
+
+    def start(self, name: str, *args: str, stdout=subprocess.DEVNULL,
+              stderr=subprocess.STDOUT) -> Child:
+        child = Child(name, subprocess.Popen(ommatidia(*args), env=self.env, stdout=stdout,
+                                             stderr=stderr, text=True))
+        self.children.append(child)
+        return child
+
+    def start_router(self) -> Child | None:
+        """The router, once it accepts connections (None if it never does)."""
+        router = self.start("router", "router", "--listen", self.endpoint)
+        return router if wait_for_port(self.port, router.proc, STARTUP_S) else None
+
+    def stop(self) -> None:
+        stop_all(self.children)
+
+
 def up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | None,
        out_dir: str | None, deadline_ms: float, port: int | None = None) -> int:
     """Run everything; the evaluator's exit code, or the first failing child's."""
-    port = port or free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    env = {**os.environ, "OMMATIDIA_CONNECT": endpoint, "OMMATIDIA_MODE": "client",
-           "PYTHONUNBUFFERED": "1"}
-    children: list[Child] = []
-
-    def start(name: str, *args: str, quiet: bool = True) -> Child:
-        out = subprocess.DEVNULL if quiet else None
-        child = Child(name, subprocess.Popen(ommatidia(*args), env=env, stdout=out,
-                                             stderr=subprocess.STDOUT if quiet else None))
-        children.append(child)
-        return child
-
+    mesh = LocalMesh(port)
     interrupted = False
     try:
-        router = start("router", "router", "--listen", endpoint)
-        if not wait_for_port(port, router.proc, STARTUP_S):
-            say(f"up: the router did not come up on {endpoint}")
+        router = mesh.start_router()
+        if router is None:
+            say(f"up: the router did not come up on {mesh.endpoint}")
             return 1
         eval_args = ["evaluate", scene, "--idle-timeout", "60"]
         if json_path:
             eval_args += ["--json", json_path]
         if out_dir:
             eval_args += ["--out", out_dir]
-        evaluator = start("evaluator", *eval_args, quiet=False)
+        evaluator = mesh.start("evaluator", *eval_args, stdout=None, stderr=None)
         for cam in site.cameras:
-            start(cam.id, "camera", scene, "--id", cam.id, "--deadline-ms", str(deadline_ms))
+            mesh.start(cam.id, "camera", scene, "--id", cam.id, "--deadline-ms", str(deadline_ms))
         sim_args = ["sim", scene, "--seed", str(seed)]
         if frames:
             sim_args += ["--frames", str(frames)]
-        start("sim", *sim_args)
-        say(f"up: router on {endpoint}, {len(site.cameras)} camera agents, sim, evaluator")
+        mesh.start("sim", *sim_args)
+        say(f"up: router on {mesh.endpoint}, {len(site.cameras)} camera agents, sim, evaluator")
         while evaluator.proc.poll() is None:
-            for child in children:
+            for child in mesh.children:
                 code = child.proc.poll()
                 # agents and the sim end by themselves (0) once the sequence is over
                 if code is not None and child is not evaluator and (code != 0 or child is router):
@@ -113,6 +128,6 @@ def up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | N
         say("up: interrupted; stopping everything")
         return 130
     finally:
-        stop_all(children)
+        mesh.stop()
         if interrupted:
             say("up: all processes stopped")

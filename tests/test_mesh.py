@@ -3,7 +3,6 @@
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -13,12 +12,7 @@ import pytest
 from protocol import TrackerMessage, encode, keys
 from services.mesh import MeshSettings, open_session, resolve_settings
 from services.status import agent_status
-
-
-def free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from services.up import free_port, wait_for_port
 
 
 def ommatidia(*args, env=None, **kw):
@@ -32,12 +26,7 @@ def router():
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     proc = ommatidia("router", "--listen", endpoint)
-    give_up = time.monotonic() + 20
-    while time.monotonic() < give_up:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                break
-        time.sleep(0.05)
+    assert wait_for_port(port, proc, 20), "router did not come up"
     yield endpoint
     proc.send_signal(signal.SIGTERM)
     proc.wait(10)
