@@ -53,6 +53,7 @@ class MeshEvaluator:
         self.frames: int | None = None
         self.seed = 0
         self.ended_at: float | None = None
+        self.complete: set[int] = set()  # frames whose truth and every report are in
         self.lock = threading.Condition()
 
     # -- callbacks --------------------------------------------------------------------
@@ -69,7 +70,7 @@ class MeshEvaluator:
         if msg is not None:
             with self.lock:
                 self.truth[msg.frame] = msg
-                self.lock.notify_all()
+                self._check_complete(msg.frame)
 
     def on_estimates(self, sample) -> None:
         # Only the header now: the full decode waits for the end, off the agents' CPU.
@@ -78,7 +79,7 @@ class MeshEvaluator:
         if origin is not None and origin[0] in self.models:
             with self.lock:
                 self.reports[origin[1]][origin[0]] = data
-                self.lock.notify_all()
+                self._check_complete(origin[1])
 
     def on_tracks(self, sample) -> None:
         data = sample.payload.to_bytes()
@@ -103,15 +104,20 @@ class MeshEvaluator:
                 "dropped": self.dropped}
 
     # -- collecting, then scoring -------------------------------------------------------
-    def _complete(self) -> int:
-        """Frames so far whose truth and every camera's report are in."""
-        return sum(1 for k in self.truth if len(self.reports.get(k, {})) == len(self.cameras))
+    def _check_complete(self, frame: int) -> None:
+        """Mark ``frame`` complete once its truth and every camera's report are in.
+        Checked per message rather than by scanning every frame (which grew with the
+        run): the evaluator shares the CPU with the agents while the sequence runs."""
+        if (frame not in self.complete and frame in self.truth
+                and len(self.reports.get(frame, {})) == len(self.cameras)):
+            self.complete.add(frame)
+            self.lock.notify_all()
 
     def _finished(self) -> bool:
         """The sequence has ended and every report is in, or the grace time is over."""
         if self.ended_at is None or self.frames is None:
             return False
-        return (self._complete() >= self.frames
+        return (len(self.complete) >= self.frames
                 or time.monotonic() - self.ended_at > END_GRACE_S)
 
     def _report(self, data: bytes | None) -> TrackEstimates:
@@ -149,7 +155,7 @@ class MeshEvaluator:
             with self.lock:
                 while not stop and not self._finished():
                     self.lock.wait(0.2)
-                    done = self._complete()
+                    done = len(self.complete)
                     if done != seen:
                         last_change, seen = time.monotonic(), done
                         if self.progress and self.frames:
