@@ -2,7 +2,14 @@
 
 A thin shell around :class:`camera_agent.manager.CameraTracker`: it subscribes to its
 own sensor key and to its neighbours' tracker keys (never a wildcard), publishes its
-tracker message and its estimates, and answers status queries.
+tracker message and its estimates, and answers status queries.  A drone's agent runs the
+same shell on its own camera's frames (``camera_id`` is then the drone's id).
+
+With drones in the site the graph moves (sec. 6.1): every agent follows the drones'
+poses (``ommatidia/<site>/pose/<drone>``, one concrete key per drone of the site file)
+and, before fusing each frame, recomputes its neighbours from the poses no older than
+``pose_max_age`` and (un)subscribes accordingly.  A drone without a fresh pose is not in
+the graph.
 
 Frame-synchronous mode (simulation): frame k is fused once every neighbour's frame-k
 message is in or the deadline passes, then the agent goes on with what it has; a missing
@@ -19,8 +26,10 @@ import threading
 import time
 from collections import defaultdict
 
-from protocol import (EstimatesMessage, ProtocolError, decode, decode_control, decode_sensor,
-                      encode, encode_estimates, keys)
+import numpy as np
+
+from protocol import (EstimatesMessage, ProtocolError, decode, decode_control, decode_pose,
+                      decode_sensor, encode, encode_estimates, keys)
 from services.mesh import MeshSettings, Stop, open_session, say
 from sim_bridge.site import Site, SiteError
 
@@ -30,12 +39,17 @@ from .manager import CameraTracker
 
 class CameraAgent:
     def __init__(self, site: Site, camera_id: str, settings: MeshSettings,
-                 deadline_ms: float = 100.0, realtime: bool = False, max_age_ms: float = 500.0):
-        if camera_id not in {c.id for c in site.cameras}:
-            known = ", ".join(c.id for c in site.cameras)
-            raise SiteError(f"{site.name}: no camera {camera_id!r} (cameras: {known})")
+                 deadline_ms: float = 100.0, realtime: bool = False, max_age_ms: float = 500.0,
+                 pose_max_age_s: float = 2.0):
+        static, drones = [c.id for c in site.cameras], [d.id for d in site.drones]
+        if camera_id not in static + drones:
+            known = ", ".join(static + drones)
+            raise SiteError(f"{site.name}: no camera or drone {camera_id!r} (known: {known})")
         self.site, self.camera_id, self.settings = site, camera_id, settings
-        self.neighbours = site.neighbours_of(camera_id)
+        self.drones = [d for d in drones if d != camera_id]
+        self.neighbours = site.neighbours_of(camera_id) if camera_id in static else []
+        self.poses: dict[str, tuple[float, np.ndarray]] = {}  # drone -> (arrival, position)
+        self.pose_max_age = pose_max_age_s
         self.deadline = deadline_ms / 1e3
         self.realtime, self.max_age = realtime, max_age_ms / 1e3
         self.tracker = CameraTracker(camera_id, site.tracker_config(), site.sensor_noise(),
@@ -47,6 +61,8 @@ class CameraAgent:
         self._end_frames: int | None = None
         self.frame, self.cycle_ms, self.dropped = -1, 0.0, 0
         self.received: dict[str, int] = {}  # tracker messages per sender
+        self._session = None
+        self._track_subs: dict[str, object] = {}  # neighbour -> its tracks subscriber
 
     # -- callbacks (Zenoh threads) ----------------------------------------------------
     def _on_tracks(self, sample) -> None:
@@ -65,6 +81,35 @@ class CameraAgent:
                 self._inbox[msg.frame][sender] = msg
             self._latest[sender] = (time.monotonic(), msg)
             self._arrived.notify_all()
+
+    def _on_pose(self, sample) -> None:
+        sender = keys.last_chunk(sample.key_expr)
+        try:
+            msg = decode_pose(sample.payload.to_bytes())
+            if msg.sender != sender:
+                raise ProtocolError(f"sender {msg.sender!r} published on {sender}'s key")
+        except ProtocolError as err:
+            self.dropped += 1
+            say(f"{self.camera_id}: dropped a pose from {sender}: {err}")
+            return
+        self.set_pose(sender, msg.position)
+
+    def set_pose(self, drone: str, position: np.ndarray) -> None:
+        """A drone's latest position (a drone's agent sets its own from telemetry)."""
+        with self._arrived:
+            self.poses[drone] = (time.monotonic(), np.asarray(position, dtype=float))
+
+    def current_neighbours(self) -> list[str]:
+        """The neighbours now: the static graph plus the drones placed by their fresh
+        poses (sec. 6.1); a drone that does not know where it is talks to nobody."""
+        if not self.site.drones:
+            return self.neighbours
+        now = time.monotonic()
+        with self._arrived:
+            fresh = {d: p for d, (t, p) in self.poses.items() if now - t <= self.pose_max_age}
+        if self.camera_id in {d.id for d in self.site.drones} and self.camera_id not in fresh:
+            return []
+        return self.site.neighbours_at(fresh).get(self.camera_id, [])
 
     def _on_control(self, sample) -> None:
         try:
@@ -91,12 +136,14 @@ class CameraAgent:
         with self._arrived:
             if self.realtime:
                 now = time.monotonic()
-                return [m for t, m in self._latest.values() if now - t <= self.max_age]
+                return [m for sender, (t, m) in self._latest.items()
+                        if sender in self.neighbours and now - t <= self.max_age]
             give_up = time.monotonic() + self.deadline
-            while (len(self._inbox[frame]) < len(self.neighbours)
+            wanted = set(self.neighbours)
+            while (not wanted <= self._inbox[frame].keys()
                    and (left := give_up - time.monotonic()) > 0):
                 self._arrived.wait(left)
-            inbox = list(self._inbox.pop(frame).values())
+            inbox = [m for sender, m in self._inbox.pop(frame).items() if sender in wanted]
             for old in [f for f in self._inbox if f <= frame]:
                 del self._inbox[old]
             return inbox
@@ -113,6 +160,7 @@ class CameraAgent:
         self.tracker.observe(s.frame, s.time, cam, s.boxes, s.depth, s.features)
         pub_tracks.put(encode(self.tracker.outgoing()))
         computing = time.perf_counter() - start
+        self._follow_graph()
         inbox = self._neighbour_messages(s.frame)
         start = time.perf_counter()
         self.tracker.fuse(inbox)
@@ -123,22 +171,44 @@ class CameraAgent:
             sender=self.camera_id, frame=s.frame, cycle_ms=self.cycle_ms, ids=est.ids,
             global_ids=est.global_ids, x=est.x, P=est.P)))
 
+    def _follow_graph(self) -> None:
+        """Subscribe to the tracks of exactly the current neighbours."""
+        now = self.current_neighbours()
+        for gone in set(self._track_subs) - set(now):
+            self._track_subs.pop(gone).undeclare()
+        for new in sorted(set(now) - set(self._track_subs)):
+            self._track_subs[new] = self._session.declare_subscriber(
+                keys.tracks(self.site.name, new), self._on_tracks)
+        if now != self.neighbours:
+            say(f"{self.camera_id}: neighbours now {', '.join(now) or 'none'}")
+        self.neighbours = now
+
     def run(self, stop: Stop | None = None) -> int:
-        stop = stop or Stop()
+        """Join the mesh on a session of its own and track until the run ends."""
+        session = open_session(self.settings)
+        try:
+            return self.serve(session, stop or Stop())
+        finally:
+            session.close()
+
+    def serve(self, session, stop: Stop) -> int:
+        """Track on an open ``session`` (a drone's agent shares its own) until the run's
+        end message, or ``stop``."""
         site, me = self.site.name, self.camera_id
         # Zenoh delivers on its own threads, which need the GIL to hand us a sample;
         # Python's default 5 ms switch interval would add up to that much per message.
         sys.setswitchinterval(0.0005)
-        session = open_session(self.settings)
+        self._session, self._track_subs = session, {}
         declared = []
         try:
             declared += [
                 session.declare_subscriber(keys.sensor(site, me),
                                            lambda s: self._frames.put(s.payload.to_bytes())),
                 session.declare_subscriber(keys.control(site), self._on_control),
-                *(session.declare_subscriber(keys.tracks(site, n), self._on_tracks)
-                  for n in self.neighbours),
+                *(session.declare_subscriber(keys.pose(site, d), self._on_pose)
+                  for d in self.drones),
             ]
+            self._follow_graph()
             pub_tracks = session.declare_publisher(keys.tracks(site, me))
             pub_estimates = session.declare_publisher(keys.estimates(site, me))
             declared += [pub_tracks, pub_estimates, session.declare_queryable(
@@ -153,11 +223,12 @@ class CameraAgent:
                 except queue.Empty:
                     if self._end_frames is not None and self.frame >= self._end_frames - 1:
                         break
+                    self._follow_graph()  # drones move between frames too
                     continue
                 self._cycle(data, pub_tracks, pub_estimates)
         finally:
-            for entity in reversed(declared):
+            for entity in [*reversed(declared), *self._track_subs.values()]:
                 entity.undeclare()
-            session.close()
+            self._track_subs = {}
         say(f"{me}: done at frame {self.frame}")
         return 0

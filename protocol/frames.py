@@ -46,7 +46,19 @@ estimates   s     sender              str
 control     e     event               str, ``"start"`` or ``"end"``
 \           n     frames              int
 \           r     seed                int
+pose        s     sender              str
+\           t     time                float64
+\           p     position            bin, 3 x <f8
+\           y     yaw_deg             float64
+viewpoint   s     drone               str
+\           t     time                float64
+\           p     position            bin, 3 x <f8
+\           y     yaw_deg             float64
 ==========  ====  ==================  ==========================================
+
+Drones publish where they are (``PoseMessage``): every agent derives the current
+communication graph from it (sec. 6.1).  Whoever plans viewpoints (the simple rule, or
+the learned policy) sends each drone its next one (``ViewpointMessage``).
 """
 
 from __future__ import annotations
@@ -164,6 +176,28 @@ class ControlMessage(WireModel):
     """Seed of the run, so every participant can log which run it took part in."""
 
 
+class PoseMessage(WireModel):
+    """Where a drone is (drone agent -> every agent), in the site frame."""
+
+    sender: Name
+    time: Real
+    """Seconds on the sender's clock (the simulator's time in simulation)."""
+    position: Annotated[np.ndarray, Array(np.float64, (3,))]
+    """x, y on the ground, z up (metres)."""
+    yaw_deg: Real
+    """Heading, degrees counter-clockwise from +x."""
+
+
+class ViewpointMessage(WireModel):
+    """The viewpoint a drone should fly to next (planner -> that drone), site frame."""
+
+    drone: Name
+    time: Real
+    position: Annotated[np.ndarray, Array(np.float64, (3,))]
+    """x, y on the ground, z height above it (metres)."""
+    yaw_deg: Real
+
+
 _SENSOR = Layout(
     SensorMessage,
     "sensor",
@@ -214,6 +248,23 @@ _CONTROL = Layout(
     Scalar("r", "seed", int),
 )
 
+_POSE = Layout(
+    PoseMessage,
+    "pose",
+    Scalar("s", "sender", str),
+    Scalar("t", "time", float),
+    Blob("p", "position"),
+    Scalar("y", "yaw_deg", float),
+)
+_VIEWPOINT = Layout(
+    ViewpointMessage,
+    "viewpoint",
+    Scalar("s", "drone", str),
+    Scalar("t", "time", float),
+    Blob("p", "position"),
+    Scalar("y", "yaw_deg", float),
+)
+
 
 def encode_sensor(msg: SensorMessage) -> bytes:
     return _SENSOR.pack(msg)
@@ -257,3 +308,21 @@ def encode_control(msg: ControlMessage) -> bytes:
 def decode_control(data: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> ControlMessage:
     """Parse and validate a control message; raises ``ProtocolError`` and nothing else."""
     return _CONTROL.decode(data, max_bytes)
+
+
+def encode_pose(msg: PoseMessage) -> bytes:
+    return _POSE.pack(msg)
+
+
+def decode_pose(data: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> PoseMessage:
+    """Parse and validate a pose message; raises ``ProtocolError`` and nothing else."""
+    return _POSE.decode(data, max_bytes)
+
+
+def encode_viewpoint(msg: ViewpointMessage) -> bytes:
+    return _VIEWPOINT.pack(msg)
+
+
+def decode_viewpoint(data: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> ViewpointMessage:
+    """Parse and validate a viewpoint message; raises ``ProtocolError`` and nothing else."""
+    return _VIEWPOINT.decode(data, max_bytes)

@@ -9,10 +9,13 @@ key                                    what
 ``ommatidia/<site>/truth``             ground truth per frame (evaluator only)
 ``ommatidia/<site>/control``           start / end of a sequence (simulator)
 ``ommatidia/<site>/agents/<id>``       liveliness token and status queryable per agent
+``ommatidia/<site>/pose/<drone>``      where a drone is (every agent: the graph)
+``ommatidia/<site>/viewpoint/<drone>`` the next viewpoint recommended to a drone
 =====================================  ===============================================
 
-Agents subscribe to concrete keys only (their own sensor, their neighbours' tracks);
-only services (evaluator, status, the simulator's pacing) use the wildcards.
+Agents subscribe to concrete keys only (their own sensor, their neighbours' tracks, each
+drone's pose by the id the site file gives); only services (evaluator, status, the
+simulator's pacing) use the wildcards.
 """
 
 from __future__ import annotations
@@ -57,6 +60,14 @@ def control(site: str) -> str:
 
 def agent(site: str, agent_id: str) -> str:
     return _key(site, "agents", _checked(agent_id, "agent id"))
+
+
+def pose(site: str, drone: str) -> str:
+    return _key(site, "pose", _checked(drone, "drone id"))
+
+
+def viewpoint(site: str, drone: str) -> str:
+    return _key(site, "viewpoint", _checked(drone, "drone id"))
 
 
 def all_estimates(site: str) -> str:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import tomllib
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -25,6 +26,7 @@ from pydantic import (BaseModel, ConfigDict, Field, PrivateAttr, ValidationError
                       ValidationInfo, field_validator, model_validator)
 
 from camera_agent.geometry import PinholeCamera
+from camera_agent.graph import communication_graph
 from camera_agent.measurement import SensorNoise
 from camera_agent.tracks import TrackerConfig, global_id_base
 
@@ -76,28 +78,45 @@ class Bounds(_Strict):
         return (self.x_min, self.y_min, self.x_max, self.y_max)
 
 
-class CameraSpec(_Strict):
+class _Intrinsics(_Strict):
+    """Image size and field of view, shared by static cameras and drones' cameras."""
+
+    width: int = Field(1440, gt=0, description="image width, pixels")
+    height: int = Field(900, gt=0, description="image height, pixels")
+    hfov_deg: float = Field(90.0, gt=0, lt=180, description="horizontal field of view")
+
+    def model_at(self, position, yaw_deg: float, pitch_deg: float) -> PinholeCamera:
+        return PinholeCamera.from_fov(self.width, self.height, self.hfov_deg, position,
+                                      yaw_deg, pitch_deg)
+
+
+class CameraSpec(_Intrinsics):
     """A static camera: pose (eq. 2 via yaw/pitch) and intrinsics from the field of view."""
 
     id: Annotated[str, Field(min_length=1)]
     position: Point3
     yaw_deg: float = Field(description="optical-axis heading, degrees CCW from world +x")
     pitch_deg: float = Field(gt=-90, lt=90, description="tilt below the horizon, degrees")
-    width: int = Field(1440, gt=0, description="image width, pixels")
-    height: int = Field(900, gt=0, description="image height, pixels")
-    hfov_deg: float = Field(90.0, gt=0, lt=180, description="horizontal field of view")
 
     def model(self) -> PinholeCamera:
-        return PinholeCamera.from_fov(self.width, self.height, self.hfov_deg, self.position,
-                                      self.yaw_deg, self.pitch_deg)
+        return self.model_at(self.position, self.yaw_deg, self.pitch_deg)
 
 
-class DroneSpec(_Strict):
-    """A mobile camera's starting pose (its motion is decided by the drone agent)."""
+class DroneSpec(_Intrinsics):
+    """A mobile camera: where it starts (its height there is its flight height) and its
+    camera, fixed to the body and pitched down; the drone agent decides its motion."""
 
     id: Annotated[str, Field(min_length=1)]
     start: Point3
     yaw_deg: float = 0.0
+    pitch_deg: float = Field(45.0, gt=0, lt=90, description=(
+        "camera tilt below the horizon, degrees: at 45 a 90-degree camera 10 m up sees "
+        "the ground from about 2 to 40 m ahead"))
+
+    def model(self, position=None, yaw_deg: float | None = None) -> PinholeCamera:
+        """The camera at a flight pose (default: the start pose)."""
+        return self.model_at(self.start if position is None else position,
+                             self.yaw_deg if yaw_deg is None else yaw_deg, self.pitch_deg)
 
 
 class PedestrianSpec(_Strict):
@@ -182,6 +201,64 @@ class MeshSpec(_Strict):
     listen: list[str] = Field(default_factory=list, description="endpoints a peer listens on")
 
 
+class GeoOrigin(_Strict):
+    """Where the site's origin (x = y = z = 0) lies on the Earth, for simulated GPS."""
+
+    lat_deg: float = Field(41.6488, ge=-90, le=90, description="latitude, degrees north")
+    lon_deg: float = Field(-0.8891, ge=-180, le=180, description="longitude, degrees east")
+    alt_m: float = Field(200.0, description="altitude of the ground above mean sea level, m")
+
+
+class FlightModel(_Strict):
+    """How the simulated drones fly and how their simulated autopilots behave.
+
+    Used by :mod:`sim_bridge.vehicle` (dynamics, geofence) and :mod:`sim_bridge.autopilot`
+    (the MAVLink endpoint each drone's flight stack talks to).  Every built-in site uses
+    the defaults; a site's ``[flight]`` table may override any of them.
+    """
+
+    autopilot: Literal["ardupilot", "px4"] = Field(
+        "ardupilot", description="which autopilot's MAVLink conventions the endpoints follow")
+    physics_hz: float = Field(100.0, ge=100, description="vehicle integration rate, Hz")
+    max_speed_m_s: PositiveFloat = Field(5.0, description="speed limit, m/s")
+    max_accel_m_s2: PositiveFloat = Field(4.0, description="acceleration limit, m/s^2")
+    max_yaw_rate_deg_s: PositiveFloat = Field(90.0, description="yaw rate limit, deg/s")
+    velocity_time_constant_s: PositiveFloat = Field(
+        0.3, description="first-order lag of the velocity toward the commanded velocity, s")
+    position_gain: PositiveFloat = Field(
+        1.0, description="position controller gain: commanded speed per metre of error, 1/s")
+    yaw_gain: PositiveFloat = Field(
+        2.0, description="heading controller gain: commanded yaw rate per degree of error, 1/s")
+    fence_margin_m: NonNegativeFloat = Field(
+        5.0, description="the geofence is the site bounds grown by this much, m")
+    min_altitude_m: PositiveFloat = Field(
+        2.0, description="lowest altitude allowed while flying (not taking off or landing), m")
+    max_altitude_m: PositiveFloat = Field(40.0, description="geofence ceiling, m")
+    takeoff_altitude_m: PositiveFloat = Field(
+        2.5, description="climb height of a takeoff that names no altitude (PX4's "
+                         "MIS_TAKEOFF_ALT default), m")
+    land_speed_m_s: PositiveFloat = Field(1.0, description="descent speed when landing, m/s")
+    setpoint_timeout_s: PositiveFloat = Field(
+        1.0, description="in GUIDED/OFFBOARD the drone holds position once setpoints have "
+                         "stopped for this long, s")
+    auto_disarm_s: NonNegativeFloat = Field(
+        10.0, description="an armed drone that has not taken off after this long disarms "
+                          "itself (0 = never), s")
+    health_delay_s: NonNegativeFloat = Field(
+        2.0, description="start-up time before GPS, EKF and pre-arm checks report healthy "
+                         "(a real ArduCopter takes about 40 s), s")
+    origin: GeoOrigin = Field(default_factory=GeoOrigin,
+                              description="geodetic position of the site origin")
+
+    @model_validator(mode="after")
+    def _altitudes_ordered(self) -> "FlightModel":
+        if not self.min_altitude_m < self.max_altitude_m:
+            raise ValueError("need min_altitude_m < max_altitude_m")
+        if not self.min_altitude_m <= self.takeoff_altitude_m <= self.max_altitude_m:
+            raise ValueError("need min_altitude_m <= takeoff_altitude_m <= max_altitude_m")
+        return self
+
+
 def _inside_rects(points: np.ndarray, rects: np.ndarray, tol: float = 1e-9) -> np.ndarray:
     """Whether each point (..., 2) lies in the union of rectangles (k, 4) x0,y0,x1,y1."""
     p = np.asarray(points, dtype=float)[..., None, :]
@@ -212,6 +289,9 @@ class Site(_Strict):
     tracker: dict[str, float] = Field(
         default_factory=dict, description="overrides of camera_agent.tracks.TrackerConfig "
                                           "(gates, lifecycle rules), by field name")
+    # Validated even when the table is absent, so a drone placed outside the default
+    # geofence is reported instead of surfacing later as a vehicle that cannot fly.
+    flight: FlightModel = Field(default_factory=FlightModel, validate_default=True)
 
     _source: Path | None = PrivateAttr(None)
 
@@ -312,6 +392,21 @@ class Site(_Strict):
                 _check_near(d.start, bounds, f"drone {i} ('{d.id}') start")
         return drones
 
+    @field_validator("flight")
+    @classmethod
+    def _drones_inside_fence(cls, flight, info: ValidationInfo):
+        bounds, drones = info.data.get("bounds"), info.data.get("drones")
+        if bounds is None or drones is None:
+            return flight
+        m = flight.fence_margin_m
+        for i, d in enumerate(drones):
+            x, y, _ = d.start
+            if not (bounds.x_min - m <= x <= bounds.x_max + m
+                    and bounds.y_min - m <= y <= bounds.y_max + m):
+                raise ValueError(f"drone {i} ('{d.id}') start {list(d.start)} is outside the "
+                                 f"geofence (the bounds grown by fence_margin_m = {m:g} m)")
+        return flight
+
     @field_validator("tracker")
     @classmethod
     def _tracker_fields(cls, values):
@@ -371,6 +466,12 @@ class Site(_Strict):
     def camera_models(self) -> dict[str, PinholeCamera]:
         """Static cameras by id, as pinhole models built from the field of view."""
         return {c.id: c.model() for c in self.cameras}
+
+    def neighbours_at(self, drone_positions: Mapping[str, np.ndarray]) -> dict[str, list[str]]:
+        """Every camera's and flying drone's neighbours with the drones at these
+        positions (sec. 6.1, :func:`camera_agent.graph.communication_graph`)."""
+        return communication_graph(self.graph, {c.id: np.asarray(c.position) for c in self.cameras},
+                                   drone_positions)
 
     def neighbours_of(self, cam_id: str) -> list[str]:
         """Communication neighbours of a camera in the undirected ``graph``."""

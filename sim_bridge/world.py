@@ -1,15 +1,16 @@
-"""The simulated world: pedestrians plus every static camera's sensor, frame by frame.
+"""The simulated world: pedestrians plus every camera's sensor, frame by frame.
 
 A world is fully determined by its seed.  The seed's :class:`numpy.random.SeedSequence`
 gives independent streams to the pedestrians, the appearance model and each camera's
 sensor; a camera's stream is keyed by a hash of its id, so adding, removing or
-reordering cameras changes neither the walkers' paths nor the other cameras' noise.
+reordering cameras (or flying drones) changes neither the walkers' paths nor the other
+cameras' noise.  Drones' cameras see from wherever the caller says the drone is.
 """
 
 from __future__ import annotations
 
 import zlib
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator, Mapping
 
 import numpy as np
 
@@ -23,12 +24,14 @@ __all__ = ["GroundTruth", "World"]
 
 
 class World:
-    """Steps a site's pedestrians and reports what each static camera detects.
+    """Steps a site's pedestrians and reports what each camera detects.
 
-    ``frames`` (default: the site's) is how many frames iteration yields.
+    ``frames`` (default: the site's) is how many frames iteration yields; ``drones``
+    names the site's drones that fly (their cameras report when given a pose).
     """
 
-    def __init__(self, site: Site, seed: int, frames: int | None = None):
+    def __init__(self, site: Site, seed: int, frames: int | None = None,
+                 drones: Iterable[str] = ()):
         self.site, self.seed = site, seed
         self.frames = site.frames if frames is None else frames
         root = np.random.SeedSequence(seed)
@@ -41,6 +44,16 @@ class World:
             cid: CameraSensor(cid, cam, site.sensor, self.appearance,
                               self.sensor_rng(sensors_seq, cid), heights)
             for cid, cam in self.cameras.items()}
+        specs = {d.id: d for d in site.drones}
+        unknown = sorted(set(drones) - set(specs))
+        if unknown:
+            raise KeyError(f"{site.name}: no drone {', '.join(unknown)} "
+                           f"(drones: {', '.join(specs) or 'none'})")
+        self.drones = {d: specs[d] for d in drones}
+        self.drone_sensors = {
+            d: CameraSensor(d, spec.model(), site.sensor, self.appearance,
+                            self.sensor_rng(sensors_seq, d), heights)
+            for d, spec in self.drones.items()}
         self.frame = 0
 
     @staticmethod
@@ -50,11 +63,16 @@ class World:
         return np.random.default_rng(np.random.SeedSequence(
             parent.entropy, spawn_key=tuple(parent.spawn_key) + (key,)))
 
-    def step(self) -> tuple[GroundTruth, dict[str, SensorFrame]]:
-        """Advance one frame: the ground truth and every camera's detections."""
+    def step(self, drone_cameras: Mapping[str, PinholeCamera] | None = None
+             ) -> tuple[GroundTruth, dict[str, SensorFrame]]:
+        """Advance one frame: the ground truth and every static camera's detections,
+        plus those of each drone in ``drone_cameras`` (its camera at its current pose)."""
         truth = self.pedestrians.step()
         self.frame += 1
-        return truth, {cid: s.observe(truth) for cid, s in self.sensors.items()}
+        sensed = {cid: s.observe(truth) for cid, s in self.sensors.items()}
+        for d, cam in (drone_cameras or {}).items():
+            sensed[d] = self.drone_sensors[d].observe(truth, cam)
+        return truth, sensed
 
     def __iter__(self) -> Iterator[tuple[GroundTruth, dict[str, SensorFrame]]]:
         """The remaining frames up to ``frames``."""

@@ -101,6 +101,48 @@ def test_agents_hear_only_their_neighbours_and_survive_bad_bytes(router):
     assert cam1.returncode == 0, cam1.stderr.read()
 
 
+def test_a_camera_follows_the_drones_as_they_fly(router):
+    # street: drone1's closest camera is cam1 at its start, cam3 at the far end.
+    import numpy as np
+
+    from protocol import PoseMessage, encode_pose
+    cam1 = ommatidia("camera", "street-sparse", "--id", "cam1", "--connect", router)
+    try:
+        wait_alive(router, "street-sparse", ["cam1"])
+        session = open_session(MeshSettings(connect=(router,)))
+        try:
+            def neighbours_after(position):
+                pose = PoseMessage(sender="drone1", time=0.0, position=np.array(position),
+                                   yaw_deg=0.0)
+                give_up = time.monotonic() + 10
+                while True:
+                    session.put(keys.pose("street-sparse", "drone1"), encode_pose(pose))
+                    time.sleep(0.3)
+                    rows = agent_status(session, "street-sparse", 2.0)
+                    found = next(r for r in rows if r["id"] == "cam1")["neighbours"]
+                    if found != last[0] or time.monotonic() > give_up:
+                        last[0] = found
+                        return found
+
+            last = [["cam2"]]
+            assert neighbours_after([5.0, 13.5, 10.0]) == ["cam2", "drone1"]
+            # Tracker messages from the drone now reach cam1; from drone2 (not a
+            # neighbour of cam1) they do not.
+            for sender in ("drone1", "drone2"):
+                session.put(keys.tracks("street-sparse", sender),
+                            encode(TrackerMessage.empty(sender, 0, 0.0)))
+            time.sleep(0.5)
+            info = next(r for r in agent_status(session, "street-sparse", 2.0)
+                        if r["id"] == "cam1")
+            assert info["received"] == {"drone1": 1}
+            assert neighbours_after([92.0, 13.5, 10.0]) == ["cam2"]
+        finally:
+            session.close()
+    finally:
+        stop(cam1)
+    assert cam1.returncode == 0, cam1.stderr.read()
+
+
 def test_a_missing_camera_never_blocks_the_others(router, tmp_path):
     env = {"OMMATIDIA_CONNECT": router}
     evaluator = ommatidia("evaluate", "street-sparse", "--json", str(tmp_path / "m.json"),
