@@ -71,7 +71,7 @@ services:
     <<: *agent
     # waits (up to --wait-agents seconds) for the evaluator and every camera, then
     # steps frame by frame
-    command: ["sim", "street-busy", "--seed", "0", "--wait-agents", "120"]
+    command: ["sim", "street-busy", "--seed", "0", "--no-drones", "--wait-agents", "120"]
 
 volumes:
   results:

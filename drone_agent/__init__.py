@@ -1,4 +1,5 @@
-"""Drone agents: the MAVLink flight stack (MPC, eq. 13) and active perception
-(beliefs, eq. 10; viewpoint policy, eq. 11-12).  A drone is also a camera agent and runs
-:mod:`camera_agent` on its own camera's frames.  Nothing here yet: the flight-stack and
-active-perception issues build it on the tracking core."""
+"""Drone agents: the MAVLink flight link (``flight``), the low-level MPC of eq. (13)
+(``mpc``) and the pilot that streams its setpoints (``pilot``), viewpoints until the
+learned policy exists (``viewpoints``), and ``agent``: one drone as a process, which flies
+and runs :mod:`camera_agent` on its own camera's frames.  Active perception (beliefs,
+eq. 10; the viewpoint policy, eq. 11-12) is still to come."""

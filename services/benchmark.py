@@ -113,7 +113,7 @@ def mesh_latency(site_path: Path, frames: int) -> dict:
         mesh.start("evaluator", "evaluate", str(site_path), "--quiet")
         for cam in site.cameras:
             mesh.start(cam.id, "camera", str(site_path), "--id", cam.id, "--deadline-ms", "2000")
-        sim = mesh.start("sim", "sim", str(site_path), "--frames", str(frames),
+        sim = mesh.start("sim", "sim", str(site_path), "--no-drones", "--frames", str(frames),
                          stderr=subprocess.PIPE)
         _, err = sim.proc.communicate(timeout=600)
     finally:

@@ -88,11 +88,19 @@ def emit(rec: RunRecord, args: argparse.Namespace, label: str) -> int:
     return 130 if rec.interrupted else 0
 
 
+def _check_drones(site, count: int) -> None:
+    if count > len(site.drones):
+        raise SiteError(f"{site.name}: --drones {count}, but the site has "
+                        f"{len(site.drones)} drone(s)")
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     site = load_site(args.scene)
-    label = f"{site.name} {args.mode} seed {args.seed}"
+    _check_drones(site, args.drones)
+    label = f"{site.name} {args.mode} seed {args.seed}" + (
+        f" + {args.drones} drone(s)" if args.drones else "")
     rec = run_scene(site, args.mode, args.seed, args.frames,
-                    progress=None if args.quiet else Progress(label))
+                    progress=None if args.quiet else Progress(label), drones=args.drones)
     return emit(rec, args, label)
 
 
@@ -108,10 +116,12 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
-    from sim_bridge.publisher import run_sim
+    from sim_bridge.publisher import MavlinkSettings, run_sim
     site = load_site(args.scene)
+    mavlink = None if args.no_drones or not site.drones else MavlinkSettings(
+        args.autopilot, args.mavlink_base_port)
     return run_sim(site, args.seed, args.frames, _settings(args, site), args.wait_agents,
-                   args.step_timeout, args.realtime)
+                   args.step_timeout, args.realtime, mavlink=mavlink)
 
 
 def cmd_camera(args: argparse.Namespace) -> int:
@@ -120,6 +130,26 @@ def cmd_camera(args: argparse.Namespace) -> int:
     agent = CameraAgent(site, args.id, _settings(args, site), args.deadline_ms,
                         args.realtime, args.max_age_ms)
     return agent.run()
+
+
+def cmd_drone(args: argparse.Namespace) -> int:
+    from drone_agent.agent import DroneError, parse_viewpoint, run_drone
+    site = load_site(args.scene)
+    if args.id not in {d.id for d in site.drones}:
+        raise SiteError(f"{site.name}: no drone {args.id!r} "
+                        f"(drones: {', '.join(d.id for d in site.drones) or 'none'})")
+    try:
+        viewpoint = parse_viewpoint(args.goto) if args.goto else None
+    except ValueError as err:
+        raise SiteError(str(err)) from None
+    settings = None if viewpoint is not None else _settings(args, site)
+    try:
+        return run_drone(site, args.id, args.mavlink, settings, viewpoint, args.on_exit,
+                         rule=args.viewpoints == "rule", deadline_ms=args.deadline_ms,
+                         health_timeout_s=args.health_timeout)
+    except DroneError as err:
+        print(f"ommatidia: {err}", file=sys.stderr)
+        return 1
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -139,11 +169,16 @@ def cmd_status(args: argparse.Namespace) -> int:
 def cmd_up(args: argparse.Namespace) -> int:
     from .up import up
     site = load_site(args.scene)
+    _check_drones(site, args.drones)
     return up(site, args.scene, args.seed, args.frames, args.json, args.out,
-              args.deadline_ms, args.port)
+              args.deadline_ms, args.port, args.drones)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.mpc:
+        from drone_agent.bench_mpc import main as mpc_benchmark
+        mpc_benchmark(["--seeds", "3"])
+        return 0
     from .benchmark import mesh_report, report
     print(mesh_report(args.frames or 200) if args.mesh else report(args.scene, args.frames,
                                                                     args.seed))
@@ -178,6 +213,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="bird's-eye PNG path (default: in --out or the current folder;"
                           " 'none' to skip)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--drones", type=_non_negative, default=0, metavar="N",
+                     help="fly the site's first N drones (in-process, hovering over the "
+                          "scene centre) as mobile cameras")
     run.set_defaults(func=cmd_run)
 
     def mesh_flags(p: argparse.ArgumentParser) -> None:
@@ -204,6 +242,15 @@ def build_parser() -> argparse.ArgumentParser:
                      help="frame-synchronous: seconds to wait for every camera per frame")
     sim.add_argument("--realtime", action="store_true",
                      help="publish at the site's frame rate without waiting for anyone")
+    sim.add_argument("--mavlink-base-port", type=int, default=None, metavar="P",
+                     help="drones' MAVLink ports: ArduPilot style drone i on TCP P + 10 i "
+                          "(default 5760; 0 = free ports, printed), PX4 style drone i sends "
+                          "to UDP P + i (default 14540)")
+    sim.add_argument("--autopilot", choices=("ardupilot", "px4"), default=None,
+                     help="MAVLink conventions of the drones' endpoints (default: the "
+                          "site's [flight] autopilot)")
+    sim.add_argument("--no-drones", action="store_true",
+                     help="static cameras only: serve no autopilots")
     mesh_flags(sim)
     sim.set_defaults(func=cmd_sim)
 
@@ -218,6 +265,26 @@ def build_parser() -> argparse.ArgumentParser:
                         help="real time: oldest neighbour data still fused")
     mesh_flags(camera)
     camera.set_defaults(func=cmd_camera)
+
+    drone = sub.add_parser("drone", help="one drone: flies over MAVLink, tracks on the mesh")
+    drone.add_argument("scene")
+    drone.add_argument("--id", required=True, help="drone id in the site")
+    drone.add_argument("--mavlink", required=True, metavar="URL",
+                       help="pymavlink connection string, e.g. tcp:127.0.0.1:5760 "
+                            "(ArduPilot SITL) or udpin:0.0.0.0:14540 (PX4 SITL)")
+    drone.add_argument("--goto", metavar="X,Y,Z,YAW",
+                       help="fly to this viewpoint (site frame, m; Z above ground; YAW "
+                            "degrees) without the mesh, exit 0 once within 0.5 m / 5 deg")
+    drone.add_argument("--on-exit", choices=("land", "hold"), default="land")
+    drone.add_argument("--viewpoints", choices=("rule", "mesh"), default="rule",
+                       help="rule: hover over the scene centre; mesh: follow the "
+                            "viewpoints published for this drone (hold without them)")
+    drone.add_argument("--deadline-ms", type=float, default=100.0,
+                       help="frame-synchronous wait for neighbours' messages")
+    drone.add_argument("--health-timeout", type=float, default=120.0, metavar="S",
+                       help="how long to wait for a healthy vehicle")
+    mesh_flags(drone)
+    drone.set_defaults(func=cmd_drone)
 
     evaluate = sub.add_parser("evaluate", help="the evaluator service on the mesh")
     evaluate.add_argument("scene")
@@ -243,6 +310,9 @@ def build_parser() -> argparse.ArgumentParser:
     upp.add_argument("--json", metavar="PATH")
     upp.add_argument("--out", metavar="DIR")
     upp.add_argument("--port", type=int, default=None, help="router port (default: a free one)")
+    upp.add_argument("--drones", type=_non_negative, default=0, metavar="N",
+                     help="also fly the site's first N drones: the sim serves their "
+                          "autopilots over MAVLink, a drone agent each flies and tracks")
     upp.add_argument("--deadline-ms", type=float, default=2000.0,
                      help="cameras' wait for neighbours per frame; longer than an agent's "
                           "default so that a simulation over processes is exactly "
@@ -253,6 +323,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("scene", nargs="?", default=DEFAULT_SCENE)
     bench.add_argument("--frames", type=_positive, default=None)
     bench.add_argument("--seed", type=int, default=0)
+    bench.add_argument("--mpc", action="store_true",
+                       help="the drones' MPC in closed loop: solve times per solver")
     bench.add_argument("--mesh", action="store_true",
                        help="latency over the mesh for 3 and 12 camera processes instead")
     bench.set_defaults(func=cmd_bench)
@@ -273,6 +345,16 @@ def _positive(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
     if value <= 0:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _non_negative(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
     return value
 
 

@@ -44,6 +44,7 @@ class MeshEvaluator:
     def __init__(self, site: Site, settings: MeshSettings, progress=None):
         self.site, self.settings, self.progress = site, settings, progress
         self.cameras = [c.id for c in site.cameras]
+        self.drones = [d.id for d in site.drones]
         self.models = site.camera_models()
         self.evaluator = Evaluator(site, self.cameras)
         self.truth: dict[int, object] = {}
@@ -76,7 +77,7 @@ class MeshEvaluator:
         # Only the header now: the full decode waits for the end, off the agents' CPU.
         data = sample.payload.to_bytes()
         origin = self._guard("estimates", estimates_origin, data)
-        if origin is not None and origin[0] in self.models:
+        if origin is not None and (origin[0] in self.models or origin[0] in self.drones):
             with self.lock:
                 self.reports[origin[1]][origin[0]] = data
                 self._check_complete(origin[1])
@@ -109,7 +110,7 @@ class MeshEvaluator:
         Checked per message rather than by scanning every frame (which grew with the
         run): the evaluator shares the CPU with the agents while the sequence runs."""
         if (frame not in self.complete and frame in self.truth
-                and len(self.reports.get(frame, {})) == len(self.cameras)):
+                and set(self.cameras) <= self.reports.get(frame, {}).keys()):
             self.complete.add(frame)
             self.lock.notify_all()
 
@@ -131,6 +132,9 @@ class MeshEvaluator:
         for k in sorted(self.truth):
             reports = self.reports.get(k, {})
             est = {c: self._report(reports.get(c)) for c in self.cameras}
+            # Drones that flew this frame join the network's ground-plane tracks, as in
+            # `ommatidia run --drones` (the image plane is the static cameras').
+            est.update({d: self._report(reports[d]) for d in self.drones if d in reports})
             self.evaluator.add(k, self.truth[k], self.models, est)
 
     def run(self, stop: Stop | None = None, idle_timeout_s: float | None = None) -> RunRecord:

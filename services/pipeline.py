@@ -20,6 +20,7 @@ from sim_bridge.site import Site
 from sim_bridge.world import World
 
 from .evaluator import Evaluator
+from .fleet import InProcessFleet
 
 MODES = ("collaborative", "single-view", "centralized")
 
@@ -40,34 +41,45 @@ class RunRecord:
     network_rows: list[tuple] = field(default_factory=list)  # (frame, gid, x, y)
     truth_rows: list[tuple] = field(default_factory=list)
     interrupted: bool = False  # stopped early (Ctrl-C): the scores cover ``frames``
+    drones: dict = field(default_factory=dict)  # flight figures when drones flew
 
     def summary(self) -> dict:
-        return {"scene": self.site.name, "mode": self.mode, "seed": self.seed,
-                "frames": self.frames, "interrupted": self.interrupted,
-                "tracking": self.metrics,
-                "timing_ms": self.timing_ms, "messages": self.message_bytes}
+        out = {"scene": self.site.name, "mode": self.mode, "seed": self.seed,
+               "frames": self.frames, "interrupted": self.interrupted,
+               "tracking": self.metrics,
+               "timing_ms": self.timing_ms, "messages": self.message_bytes}
+        if self.drones:
+            out["drones"] = self.drones
+        return out
 
 
 def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
               frames: int | None = None, config: TrackerConfig | None = None,
-              progress: Callable[[int, int], None] | None = None) -> RunRecord:
+              progress: Callable[[int, int], None] | None = None,
+              drones: int = 0) -> RunRecord:
     """Run one sequence end to end and score it (image plane per camera, ground plane
-    for the network)."""
+    for the network).  ``drones``: how many of the site's drones fly (in-process
+    vehicles under the MPC, hovering over the scene centre) and track as cameras."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if not 0 <= drones <= len(site.drones):
+        raise ValueError(f"{site.name} has {len(site.drones)} drones; cannot fly {drones}")
     config = config or site.tracker_config()
-    world = World(site, seed, frames)
+    drone_ids = [d.id for d in site.drones[:drones]]
+    world = World(site, seed, frames, drone_ids)
+    fleet = InProcessFleet(site, drone_ids) if drone_ids else None
     n_frames = world.frames
     sensor = site.sensor
     noise = site.sensor_noise()
-    cam_ids = list(world.cameras)
+    cam_ids = list(world.cameras) + drone_ids
     dim = sensor.appearance_dim
     if mode == "centralized":
         central = CentralTracker(config, noise, dim)
     else:
         trackers = {c: CameraTracker(c, config, noise, dim) for c in cam_ids}
-    neighbours = {c: site.neighbours_of(c) if mode == "collaborative" else [] for c in cam_ids}
-    evaluator = Evaluator(site, cam_ids)
+    # Image-plane scores are the static cameras' (comparable with and without drones);
+    # the drones' trackers count in the network's ground-plane tracks.
+    evaluator = Evaluator(site, list(world.cameras))
     rec = RunRecord(site, mode, seed, n_frames, {}, {}, {})
     sent_bytes = sent_trackers = 0
     t_sim = t_track = t_eval = 0.0
@@ -76,7 +88,10 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
     try:
         for k in range(n_frames):
             t0 = time.perf_counter()
-            truth, sensed = world.step()
+            if fleet is not None:
+                fleet.fly(1.0 / site.frame_rate_hz)
+            truth, sensed = world.step(fleet.cameras() if fleet is not None else None)
+            neighbours = _neighbours(site, mode, fleet, cam_ids)
             t1 = time.perf_counter()
             if mode == "centralized":
                 central.step(truth.frame, truth.time, [
@@ -117,10 +132,20 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
     rec.timing_ms = _timing_summary(timings, n_frames, len(cam_ids), {
         "total": time.perf_counter() - wall, "simulation": t_sim, "tracking": t_track,
         "evaluation": t_eval})
+    if fleet is not None:
+        rec.drones = fleet.summary()
     rec.message_bytes = {
         "bytes_per_tracker": sent_bytes / sent_trackers if sent_trackers else 0.0,
         "bytes_per_frame_per_camera": sent_bytes / max(n_frames * len(cam_ids), 1)}
     return rec
+
+
+def _neighbours(site: Site, mode: str, fleet, cam_ids: list[str]) -> dict[str, list[str]]:
+    """This frame's communication graph: none in single view, the site's graph with
+    the drones where they are now (sec. 6.1) when collaborating."""
+    if mode != "collaborative":
+        return {c: [] for c in cam_ids}
+    return site.neighbours_at(fleet.positions() if fleet is not None else {})
 
 
 def _timing_summary(timings, frames: int, cameras: int, stages: dict[str, float]) -> dict:

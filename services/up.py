@@ -3,7 +3,9 @@
 Starts a Zenoh router on a free loopback port, the evaluator, one agent per camera and
 the simulator, each as its own `ommatidia` process, waits for the evaluator's metrics,
 and shuts everything down: also on Ctrl-C, and at once when any child dies (no orphans;
-non-zero exit naming the child).
+non-zero exit naming the child).  With ``drones`` the simulator also serves the drones'
+autopilots (ArduPilot style, on free loopback ports) and a drone agent per flying drone
+flies its vehicle over MAVLink and tracks on the mesh.
 """
 
 from __future__ import annotations
@@ -27,6 +29,25 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def free_port_block(count: int, step: int, tries: int = 50) -> int:
+    """A base port with base + step * i free for i < count (ArduPilot SITL's layout)."""
+    for _ in range(tries):
+        base = free_port()
+        ports = [base + step * i for i in range(count)]
+        if ports[-1] < 65536 and all(_port_free(p) for p in ports):
+            return base
+    raise OSError(f"no {count} free ports {step} apart after {tries} tries")
+
+
+def _port_free(port: int) -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
 
 
 def wait_for_port(port: int, proc: subprocess.Popen, timeout: float) -> bool:
@@ -92,7 +113,8 @@ class LocalMesh:
 
 
 def up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | None,
-       out_dir: str | None, deadline_ms: float, port: int | None = None) -> int:
+       out_dir: str | None, deadline_ms: float, port: int | None = None,
+       drones: int = 0) -> int:
     """Run everything; the evaluator's exit code, or the first failing child's."""
     mesh = LocalMesh(port)
     interrupted = False
@@ -112,8 +134,17 @@ def up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | N
         sim_args = ["sim", scene, "--seed", str(seed)]
         if frames:
             sim_args += ["--frames", str(frames)]
+        if drones:
+            base = free_port_block(len(site.drones), 10)
+            sim_args += ["--autopilot", "ardupilot", "--mavlink-base-port", str(base)]
+            for i, drone in enumerate(site.drones[:drones]):
+                mesh.start(drone.id, "drone", scene, "--id", drone.id, "--mavlink",
+                           f"tcp:127.0.0.1:{base + 10 * i}", "--deadline-ms", str(deadline_ms))
+        else:
+            sim_args += ["--no-drones"]
         mesh.start("sim", *sim_args)
-        say(f"up: router on {mesh.endpoint}, {len(site.cameras)} camera agents, sim, evaluator")
+        say(f"up: router on {mesh.endpoint}, {len(site.cameras)} camera agents, "
+            f"{drones} drone agents, sim, evaluator")
         while evaluator.proc.poll() is None:
             for child in mesh.children:
                 code = child.proc.poll()

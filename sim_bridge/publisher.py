@@ -6,6 +6,13 @@ until every camera has reported the current one (or ``step_timeout`` passes: a d
 agent slows the sequence down but never stops it), which makes a run over the mesh
 reproduce `ommatidia run` exactly.  With ``realtime`` it publishes at the site's frame
 rate whatever the agents do.
+
+With ``mavlink`` it also plays every drone's autopilot (:class:`sim_bridge.autopilot.Fleet`:
+a MAVLink endpoint per drone, flying in real time) and publishes each drone camera's
+frame from wherever that drone is when the frame is taken.  The pacing then also waits
+for every drone whose agent is alive (liveliness), so a drone agent that is still taking
+off does not hold the cameras back, and is waited for once it tracks; and frames never
+come faster than the site's frame rate, since the vehicles' clock is the wall clock.
 """
 
 from __future__ import annotations
@@ -13,13 +20,16 @@ from __future__ import annotations
 import sys
 import threading
 import time
+from dataclasses import dataclass
 
 import numpy as np
+import zenoh
 
 from protocol import (ControlMessage, ProtocolError, SensorMessage, TruthMessage,
                       encode_control, encode_sensor, encode_truth, estimates_origin, keys)
-from services.mesh import MeshSettings, Stop, open_session, say
+from services.mesh import MeshError, MeshSettings, Stop, open_session, say
 
+from .autopilot import Fleet as AutopilotFleet
 from .site import Site
 from .world import World
 
@@ -55,17 +65,76 @@ def wait_for_agents(session, site: str, expected: set[str], timeout: float, stop
         time.sleep(0.1)
 
 
+@dataclass(frozen=True)
+class MavlinkSettings:
+    """How the simulator serves the drones' autopilots: ``style`` (the site's
+    ``[flight] autopilot`` when None) and ``base_port`` (ArduPilot: drone i on TCP
+    base + 10 i, default 5760, 0 = free ports; PX4: drone i sends to UDP base + i,
+    default 14540)."""
+
+    style: str | None = None
+    base_port: int | None = None
+
+
 def run_sim(site: Site, seed: int, frames: int | None, settings: MeshSettings,
             wait_agents_s: float = 60.0, step_timeout_s: float = 5.0, realtime: bool = False,
-            stop: Stop | None = None) -> int:
+            stop: Stop | None = None, mavlink: MavlinkSettings | None = None) -> int:
     stop = stop or Stop()
     sys.setswitchinterval(0.0005)  # see camera_agent.agent: samples arrive on other threads
-    world = World(site, seed, frames)
+    drones = [d.id for d in site.drones] if mavlink is not None else []
+    world = World(site, seed, frames, drones)
     name, cams = site.name, list(world.cameras)
+    autopilots = None
+    if drones:
+        try:
+            autopilots = AutopilotFleet(site, style=mavlink.style,
+                                        base_port=mavlink.base_port).start()
+        except OSError as err:
+            raise MeshError(f"sim: cannot serve the drones' MAVLink endpoints: {err}") from None
+        say("sim: autopilots (" + autopilots.style + ") " + ", ".join(
+            f"{d} on {'tcp' if autopilots.style == 'ardupilot' else 'udp'}:{port}"
+            for d, port in autopilots.ports.items()))
+    try:
+        return _serve(site, world, name, cams, settings, wait_agents_s, step_timeout_s,
+                      realtime, stop, seed, autopilots)
+    finally:
+        if autopilots is not None:
+            autopilots.stop()
+            _report_flight(autopilots)
+
+
+def _report_flight(autopilots: AutopilotFleet) -> None:
+    """The geofence record of the run: breaches must be 0."""
+    for drone, st in autopilots.stats().items():
+        say(f"sim: {drone}: geofence breaches {st.breaches}, clamped setpoints {st.clamped}, "
+            f"refused setpoints {st.refused_setpoints}, rejected commands "
+            f"{st.rejected_commands}")
+
+
+def _drone_cameras(site: Site, autopilots: AutopilotFleet | None) -> dict:
+    """Each drone's camera where its vehicle is now."""
+    if autopilots is None:
+        return {}
+    specs = {d.id: d for d in site.drones}
+    return {d: specs[d].model(np.asarray(st.position, float), st.yaw_deg)
+            for d, st in autopilots.states().items()}
+
+
+def _serve(site, world, name, cams, settings, wait_agents_s, step_timeout_s, realtime, stop,
+           seed, autopilots) -> int:
     session = open_session(settings)
     reported: dict[int, set[str]] = {}
     latencies: list[float] = []  # publish -> last camera's fused report, per frame
     changed = threading.Condition()
+    drone_ids = {d.id for d in site.drones}
+    flying: set[str] = set()  # drones whose agents are alive: the pacing waits for them
+
+    def on_liveliness(sample) -> None:
+        agent = keys.last_chunk(sample.key_expr)
+        if agent in drone_ids:
+            with changed:
+                (flying.add if sample.kind == zenoh.SampleKind.PUT else flying.discard)(agent)
+                changed.notify_all()
 
     def on_estimates(sample) -> None:
         try:
@@ -77,8 +146,12 @@ def run_sim(site: Site, seed: int, frames: int | None, settings: MeshSettings,
             changed.notify_all()
 
     declared = [session.declare_subscriber(keys.all_estimates(name), on_estimates)]
+    if autopilots is not None:
+        declared.append(session.liveliness().declare_subscriber(
+            keys.all_agents(name), on_liveliness, history=True))
     try:
-        pubs = {c: session.declare_publisher(keys.sensor(name, c)) for c in cams}
+        pubs = {c: session.declare_publisher(keys.sensor(name, c))
+                for c in cams + list(world.drones)}
         pub_truth = session.declare_publisher(keys.truth(name))
         pub_control = session.declare_publisher(keys.control(name))
         declared += [*pubs.values(), pub_truth, pub_control]
@@ -93,24 +166,30 @@ def run_sim(site: Site, seed: int, frames: int | None, settings: MeshSettings,
             if stop:
                 break
             started = time.monotonic()
-            truth, sensed = world.step()
-            frames_out = [encode_sensor(sensor_message(sensed[c])) for c in cams]
+            truth, sensed = world.step(_drone_cameras(site, autopilots))
+            frames_out = {c: encode_sensor(sensor_message(f)) for c, f in sensed.items()}
+            with changed:
+                waiting_for = set(cams) | flying
             published = time.monotonic()
             pub_truth.put(encode_truth(truth_message(truth)))
-            for c, data in zip(cams, frames_out):
+            for c, data in frames_out.items():
                 pubs[c].put(data)
             if realtime:
                 time.sleep(max(0.0, period - (time.monotonic() - started)))
                 continue
             with changed:
-                changed.wait_for(lambda: reported.get(k, set()) >= set(cams) or bool(stop),
+                changed.wait_for(lambda: reported.get(k, set()) >= waiting_for or bool(stop),
                                  timeout=step_timeout_s)
-                late = set(cams) - reported.pop(k, set())
+                late = waiting_for - reported.pop(k, set())
             if not late:
                 latencies.append(time.monotonic() - published)
             if late:
                 say(f"sim: frame {k}: no report from {', '.join(sorted(late))} "
                     f"within {step_timeout_s:.1f} s; going on")
+            if autopilots is not None:
+                # The vehicles fly in real time: frames may not outrun them, or the drones
+                # would crawl through the sequence.
+                time.sleep(max(0.0, period - (time.monotonic() - started)))
         pub_control.put(encode_control(ControlMessage(event="end", frames=world.frames,
                                                       seed=seed)))
         time.sleep(0.2)  # let the end message leave before the session closes

@@ -150,7 +150,7 @@ def test_a_missing_camera_never_blocks_the_others(router, tmp_path):
     cams = [ommatidia("camera", "street-sparse", "--id", c, "--deadline-ms", "50", env=env)
             for c in ("cam1", "cam2")]  # cam3 never comes
     wait_alive(router, "street-sparse", ["cam1", "cam2", "evaluator"])
-    sim = ommatidia("sim", "street-sparse", "--frames", "20", "--wait-agents", "1",
+    sim = ommatidia("sim", "street-sparse", "--no-drones", "--frames", "20", "--wait-agents", "1",
                     "--step-timeout", "0.3", env=env)
     try:
         assert sim.wait(120) == 0, sim.stderr.read()
@@ -250,7 +250,7 @@ def test_realtime_mode_runs_on_the_clock(router, tmp_path):
     rows = wait_alive(router, "street-sparse", ["cam1", "cam2", "cam3", "evaluator"])
     assert {r["mode"] for r in rows if r["role"] == "camera"} == {"realtime"}
     started = time.monotonic()
-    sim = ommatidia("sim", "street-sparse", "--frames", "16", "--realtime", env=env)
+    sim = ommatidia("sim", "street-sparse", "--no-drones", "--frames", "16", "--realtime", env=env)
     try:
         assert sim.wait(120) == 0, sim.stderr.read()
         # 16 frames at the site's 4 Hz: about 4 s, not as fast as the agents can go

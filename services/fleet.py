@@ -1,0 +1,69 @@
+"""The drones of `ommatidia run --drones N`: simulated vehicles flown in-process.
+
+Each drone is the simulator's vehicle (:mod:`sim_bridge.vehicle`, the same one the
+MAVLink endpoints of `ommatidia sim` serve) flown by the drone agent's pilot (the MPC of
+eq. 13, :mod:`drone_agent.pilot`) at 1/tau_l, without sockets in between: the same
+dynamics and controller as on the mesh, at the speed of one process.  It takes off to
+its flight height (its start height), then heads for its viewpoint.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from camera_agent.geometry import PinholeCamera
+from drone_agent.pilot import Pilot
+from drone_agent.viewpoints import centre_viewpoints
+from sim_bridge.site import Site
+from sim_bridge.vehicle import Mode, Setpoint, Vehicle
+
+
+class InProcessFleet:
+    """Flying drones, their pilots and their viewpoints (the centre-hover rule until a
+    policy gives others)."""
+
+    def __init__(self, site: Site, drone_ids: list[str]):
+        self.site = site
+        self.specs = {d.id: d for d in site.drones if d.id in drone_ids}
+        self.vehicles = {d: Vehicle.from_site(site, d) for d in drone_ids}
+        self.pilots = {d: Pilot.for_site(site) for d in drone_ids}
+        self.viewpoints = centre_viewpoints(site, drone_ids)
+        self.dt = self.pilots[drone_ids[0]].config.dt if drone_ids else 0.05
+        self.solve_s: list[float] = []  # every MPC solve, for the timing summary
+        self.fallbacks = 0
+        for d, vehicle in self.vehicles.items():
+            vehicle.arm()
+            vehicle.takeoff(self.specs[d].start[2], then=Mode.GUIDED)
+
+    def fly(self, seconds: float) -> None:
+        """Advance every drone by ``seconds``: the pilot's setpoint every tau_l while
+        the drone is guided (during the takeoff the autopilot climbs by itself)."""
+        for _ in range(max(1, round(seconds / self.dt))):
+            for d, vehicle in self.vehicles.items():
+                if vehicle.mode is Mode.GUIDED:
+                    cmd = self.pilots[d].command(vehicle.position, vehicle.velocity,
+                                                 vehicle.yaw_deg, self.viewpoints[d])
+                    self.solve_s.append(cmd.result.solve_time_s)
+                    self.fallbacks += cmd.result.fallback
+                    vehicle.set_setpoint(Setpoint(tuple(map(float, cmd.position)),
+                                                  tuple(map(float, cmd.velocity)),
+                                                  yaw_deg=cmd.yaw_deg))
+                vehicle.step(self.dt)
+
+    def positions(self) -> dict[str, np.ndarray]:
+        return {d: np.asarray(v.position, float) for d, v in self.vehicles.items()}
+
+    def cameras(self) -> dict[str, PinholeCamera]:
+        """Each drone's camera where the drone is now."""
+        return {d: self.specs[d].model(np.asarray(v.position, float), v.yaw_deg)
+                for d, v in self.vehicles.items()}
+
+    def summary(self) -> dict:
+        """MPC solve times (ms) and the vehicles' geofence counters."""
+        ms = 1e3 * np.asarray(self.solve_s) if self.solve_s else np.zeros(1)
+        return {"mpc_solves": len(self.solve_s), "mpc_median_ms": float(np.median(ms)),
+                "mpc_p95_ms": float(np.percentile(ms, 95)), "mpc_fallbacks": self.fallbacks,
+                "geofence_breaches": sum(v.breaches for v in self.vehicles.values()),
+                "distance_to_viewpoint_m": {
+                    d: float(np.linalg.norm(np.asarray(v.position) - self.viewpoints[d][:3]))
+                    for d, v in self.vehicles.items()}}

@@ -1,0 +1,201 @@
+"""The drone agent: its flight over real MAVLink against the simulator's autopilots, its
+failsafes, `ommatidia drone --goto` end to end, and drones joining the tracking."""
+
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from drone_agent.agent import DroneError, Flight, Viewpoints, check_in_fence, goto
+from drone_agent.flight import FlightLink
+from services.pipeline import run_scene
+from sim_bridge.autopilot import AutopilotEndpoint
+from sim_bridge.site import load_site
+from sim_bridge.vehicle import Geofence, Vehicle
+
+_STREET = load_site("street-sparse")
+SITE = _STREET.model_copy(update={"flight": _STREET.flight.model_copy(
+    update={"health_delay_s": 0.5})})
+
+
+def free_port(kind=socket.SOCK_STREAM):
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(predicate, timeout_s, what):
+    give_up = time.monotonic() + timeout_s
+    while not predicate():
+        assert time.monotonic() < give_up, f"timed out waiting for {what}"
+        time.sleep(0.02)
+
+
+@pytest.fixture(params=["ardupilot", "px4"])
+def flight(request):
+    """drone1 of the street behind a simulated autopilot of each style, and the drone
+    agent's flight over a real socket to it, taken off."""
+    style = request.param
+    vehicle = Vehicle.from_site(SITE, "drone1")
+    if style == "ardupilot":
+        ep = AutopilotEndpoint("drone1", vehicle, "ardupilot", 0)
+        url = f"tcp:127.0.0.1:{ep.port}"
+    else:
+        port = free_port(socket.SOCK_DGRAM)
+        url = f"udpin:127.0.0.1:{port}"
+        ep = AutopilotEndpoint("drone1", vehicle, "px4", port, bind_port=0)
+    link = FlightLink(url)
+    ep.start()
+    f = Flight(SITE, "drone1", link)
+    f.take_off(progress=lambda _: None, health_timeout_s=20)
+    yield f, ep
+    link.close()
+    ep.stop()
+
+
+def test_the_agent_takes_off_and_streams_setpoints_in_each_autopilots_way(flight):
+    f, ep = flight
+    # ArduPilot: GUIDED (custom mode 4); PX4: OFFBOARD, entered only after streaming.
+    expected = "GUIDED" if ep.style == "ardupilot" else "OFFBOARD"
+    wait_until(lambda: f.link.mode == expected, 3, expected)  # heartbeats come at 1 Hz
+    assert f.link.armed and f.streaming
+    height = SITE.drones[0].start[2]
+    assert ep.flight_state().position[2] == pytest.approx(height, abs=0.5)
+    give_up = time.monotonic() + 5  # the autopilot finishes its climb first
+    while (ep.vehicle.target() is None or ep.vehicle.target().velocity is None) \
+            and time.monotonic() < give_up:
+        f.step(np.array([8.0, 16.0, height, 30.0]))
+        time.sleep(0.05)
+    # What the autopilot decoded from our SET_POSITION_TARGET_LOCAL_NED (type_mask 2496,
+    # MAV_FRAME_LOCAL_NED): a position, a velocity feed-forward and a yaw.
+    target = ep.vehicle.target()
+    assert target is not None and target.position is not None and target.velocity is not None
+    assert target.yaw_deg is not None and target.yaw_rate_deg_s is None
+    assert ep.stats().refused_setpoints == 0
+
+
+def test_goto_reaches_the_viewpoint_within_half_a_metre_and_5_degrees(flight):
+    f, ep = flight
+    viewpoint = np.array([14.0, 18.0, 12.0, 120.0])
+    goto(f, viewpoint, timeout_s=30)
+    st = ep.flight_state()
+    assert math.dist(st.position, viewpoint[:3]) <= 0.5
+    assert abs((st.yaw_deg - 120.0 + 180) % 360 - 180) <= 5
+    assert ep.stats().breaches == 0 and f.clamped == 0
+    ms = 1e3 * np.asarray(f.solve_s)
+    assert np.percentile(ms, 95) < 50  # the 20 Hz loop's whole budget
+
+
+def test_no_viewpoint_for_a_second_means_hold(flight):
+    f, ep = flight
+    views = Viewpoints(SITE, "drone1", rule=False)  # nobody publishes viewpoints
+    assert views.current() is None
+    f.step(views.current())
+    expected = "LOITER" if ep.style == "ardupilot" else "AUTO.LOITER"
+    wait_until(lambda: f.link.mode == expected, 3, f"{expected}")
+    assert not f.streaming
+    # A viewpoint again: back to following setpoints, from where it is.
+    f.step(np.array([6.0, 14.0, 10.0, 0.0]))
+    wait_until(lambda: f.link.mode in ("GUIDED", "OFFBOARD"), 3, "setpoint mode again")
+
+
+def test_a_lost_link_stops_the_stream_without_an_error(flight):
+    f, ep = flight
+    ep.stop()
+    wait_until(lambda: not f.link.link_ok, 4, "the link to drop")
+    assert f.step(np.array([10.0, 10.0, 10.0, 0.0])) is None
+    assert not f.streaming
+
+
+def test_a_viewpoint_outside_the_geofence_is_refused_before_flying():
+    fence = Geofence.for_site(SITE.bounds, SITE.flight)
+    with pytest.raises(DroneError, match="outside the geofence"):
+        check_in_fence(fence, np.array([500.0, 0.0, 10.0, 0.0]))
+    with pytest.raises(DroneError, match="outside the geofence"):
+        check_in_fence(fence, np.array([10.0, 10.0, 0.5, 0.0]))  # below the floor
+    check_in_fence(fence, np.array([10.0, 10.0, 10.0, 0.0]))
+
+
+def _cli(*args):
+    return subprocess.Popen([sys.executable, "-m", "services.cli", *args], text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+@pytest.mark.parametrize("style", ["ardupilot", "px4"])
+def test_sim_and_drone_goto_as_separate_processes(style):
+    mavlink = free_port(socket.SOCK_DGRAM if style == "px4" else socket.SOCK_STREAM)
+    zenoh_port = free_port()
+    sim = _cli("sim", "street-sparse", "--mesh-mode", "peer", "--listen",
+               f"tcp/127.0.0.1:{zenoh_port}", "--realtime", "--wait-agents", "0",
+               "--frames", "4000", "--autopilot", style, "--mavlink-base-port", str(mavlink))
+    try:
+        time.sleep(2.0)
+        assert sim.poll() is None, sim.stderr.read()
+        url = (f"tcp:127.0.0.1:{mavlink}" if style == "ardupilot"
+               else f"udpin:127.0.0.1:{mavlink}")
+        drone = subprocess.run(
+            [sys.executable, "-m", "services.cli", "drone", "street-sparse", "--id", "drone1",
+             "--mavlink", url, "--goto", "20,12,9,90"],
+            capture_output=True, text=True, timeout=120)
+        assert drone.returncode == 0, drone.stderr[-2000:]
+        assert "reached" in drone.stderr
+    finally:
+        sim.send_signal(signal.SIGINT)
+        _, err = sim.communicate(timeout=30)
+    assert "drone1: geofence breaches 0" in err, err[-2000:]
+
+
+def test_goto_outside_the_fence_exits_non_zero_with_the_reason():
+    drone = subprocess.run(
+        [sys.executable, "-m", "services.cli", "drone", "street-sparse", "--id", "drone1",
+         "--mavlink", "tcp:127.0.0.1:9", "--goto", "500,0,10,0"],
+        capture_output=True, text=True, timeout=60)
+    assert drone.returncode == 1 and "outside the geofence" in drone.stderr
+
+
+def _worst_overshoot(pilot):
+    """Fly drone1 of the street in-process from its start height to 30 m away; how far
+    past the viewpoint it ever gets (m)."""
+    from sim_bridge.vehicle import Mode, Setpoint
+    vehicle = Vehicle.from_site(SITE, "drone1")
+    vehicle.arm()
+    vehicle.takeoff(10.0, then=Mode.GUIDED)
+    vehicle.step(8.0)
+    goal = np.array([vehicle.position[0] + 30.0, vehicle.position[1], 10.0, 0.0])
+    worst = 0.0
+    for _ in range(300):
+        cmd = pilot.command(vehicle.position, vehicle.velocity, vehicle.yaw_deg, goal)
+        vehicle.set_setpoint(Setpoint(tuple(map(float, cmd.position)),
+                                      tuple(map(float, cmd.velocity)), yaw_deg=cmd.yaw_deg))
+        vehicle.step(pilot.config.dt)
+        worst = max(worst, vehicle.position[0] - goal[0])
+    return worst, math.dist(vehicle.position, goal[:3])
+
+
+def test_the_pilot_leads_the_autopilots_velocity_lag():
+    from drone_agent.pilot import Pilot, mpc_config_for
+    led, led_error = _worst_overshoot(Pilot.for_site(SITE))
+    naive, _ = _worst_overshoot(Pilot(mpc_config_for(SITE), lead_s=0.0))
+    assert led < 0.3 and led_error < 0.1
+    assert naive > 5.0  # the k = 1 velocity brakes at dt / lag of the plan: far too late
+
+
+def test_flying_drones_reach_their_viewpoints_and_join_the_tracking():
+    site = load_site("street-busy")
+    static = run_scene(site, "collaborative", 1, 160)
+    flying = run_scene(site, "collaborative", 1, 160, drones=2)
+    assert flying.drones["geofence_breaches"] == 0
+    assert flying.drones["mpc_fallbacks"] == 0
+    assert max(flying.drones["distance_to_viewpoint_m"].values()) < 0.5
+    # The drones' cameras find people the static ones miss (fewer misses on the ground
+    # plane).  Their tracks also add false positives today, so the network's MOTA drops:
+    # the flight-stack issue's "keep or improve MOTA" is open (see the README).
+    ground = lambda rec: rec.metrics["ground_plane"]  # noqa: E731
+    assert ground(flying)["fn"] < ground(static)["fn"]
