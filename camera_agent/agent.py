@@ -65,16 +65,25 @@ class CameraAgent:
         self._track_subs: dict[str, object] = {}  # neighbour -> its tracks subscriber
 
     # -- callbacks (Zenoh threads) ----------------------------------------------------
-    def _on_tracks(self, sample) -> None:
+    def _decode_from(self, sample, decoder, what: str):
+        """(sender, message) of a sample on a sender's own key, or None: a message that
+        does not decode, or whose sender is not the key's owner, is counted and logged."""
         sender = keys.last_chunk(sample.key_expr)
         try:
-            msg = decode(sample.payload.to_bytes())
+            msg = decoder(sample.payload.to_bytes())
             if msg.sender != sender:
                 raise ProtocolError(f"sender {msg.sender!r} published on {sender}'s key")
         except ProtocolError as err:
             self.dropped += 1
-            say(f"{self.camera_id}: dropped a message from {sender}: {err}")
+            say(f"{self.camera_id}: dropped a {what} from {sender}: {err}")
+            return None
+        return sender, msg
+
+    def _on_tracks(self, sample) -> None:
+        got = self._decode_from(sample, decode, "message")
+        if got is None:
             return
+        sender, msg = got
         with self._arrived:
             self.received[sender] = self.received.get(sender, 0) + 1
             if msg.frame > self.frame:
@@ -83,16 +92,9 @@ class CameraAgent:
             self._arrived.notify_all()
 
     def _on_pose(self, sample) -> None:
-        sender = keys.last_chunk(sample.key_expr)
-        try:
-            msg = decode_pose(sample.payload.to_bytes())
-            if msg.sender != sender:
-                raise ProtocolError(f"sender {msg.sender!r} published on {sender}'s key")
-        except ProtocolError as err:
-            self.dropped += 1
-            say(f"{self.camera_id}: dropped a pose from {sender}: {err}")
-            return
-        self.set_pose(sender, msg.position)
+        got = self._decode_from(sample, decode_pose, "pose")
+        if got is not None:
+            self.set_pose(got[0], got[1].position)
 
     def set_pose(self, drone: str, position: np.ndarray) -> None:
         """A drone's latest position (a drone's agent sets its own from telemetry)."""

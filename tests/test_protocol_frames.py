@@ -316,3 +316,25 @@ def test_estimates_origin_reads_sender_and_frame_and_rejects_other_kinds():
         estimates_origin(encode_truth(make_truth(2)))
     with pytest.raises(ProtocolError):
         estimates_origin(b"\x00\x01")
+
+
+def test_pose_and_viewpoint_messages_round_trip_and_refuse_bad_input():
+    import numpy as np
+    import pytest
+
+    from protocol import (PoseMessage, ProtocolError, ViewpointMessage, decode_pose,
+                          decode_viewpoint, encode_pose, encode_viewpoint)
+    pose = PoseMessage(sender="drone1", time=2.5, position=np.array([1.0, 2.0, 10.0]),
+                       yaw_deg=-30.0)
+    back = decode_pose(encode_pose(pose))
+    assert back.sender == "drone1" and back.yaw_deg == -30.0
+    np.testing.assert_array_equal(back.position, pose.position)
+    view = ViewpointMessage(drone="drone2", time=0.0, position=np.array([5.0, 6.0, 9.0]),
+                            yaw_deg=90.0)
+    assert decode_viewpoint(encode_viewpoint(view)).drone == "drone2"
+    with pytest.raises(ProtocolError, match="expected a pose message"):
+        decode_pose(encode_viewpoint(view))
+    with pytest.raises(ProtocolError):
+        decode_viewpoint(b"\x93not a message")
+    with pytest.raises(ValueError, match="NaN"):
+        PoseMessage(sender="d", time=0.0, position=np.array([np.nan, 0.0, 0.0]), yaw_deg=0.0)
