@@ -91,7 +91,8 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
             if fleet is not None:
                 fleet.fly(1.0 / site.frame_rate_hz)
             truth, sensed = world.step(fleet.cameras() if fleet is not None else None)
-            neighbours = _neighbours(site, mode, fleet, cam_ids)
+            if fleet is not None or k == 0:  # without drones the graph never changes
+                neighbours = _neighbours(site, mode, fleet, cam_ids)
             t1 = time.perf_counter()
             if mode == "centralized":
                 central.step(truth.frame, truth.time, [

@@ -383,7 +383,45 @@ class EndpointStats:
     #                         whose handling failed
 
 
-class AutopilotEndpoint:
+class _Served:
+    """Serving one or more endpoints with a :class:`_Runner`: :meth:`start` a background
+    thread or :meth:`serve_forever` in the calling one, :meth:`stop` from another (which
+    also closes the sockets).  Subclasses say what to serve, how fast, under what name
+    (:meth:`_serving`), and how to :meth:`close`."""
+
+    _runner: "_Runner | None" = None
+
+    def _serving(self) -> tuple[list, float, str]:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def _new_runner(self) -> "_Runner":
+        endpoints, physics_hz, name = self._serving()
+        if self._runner is not None:
+            raise RuntimeError(f"{name} is already running")
+        self._runner = _Runner(endpoints, physics_hz, name)
+        return self._runner
+
+    def start(self) -> Self:
+        """Serve in a background thread (physics at the site's physics_hz)."""
+        self._new_runner().start()
+        return self
+
+    def serve_forever(self) -> None:
+        """Serve in the calling thread until :meth:`stop` is called from another."""
+        self._new_runner().run()
+
+    def stop(self) -> None:
+        """Stop serving (if running) and close the sockets."""
+        if self._runner is not None:
+            self._runner.stop()
+            self._runner = None
+        self.close()
+
+
+class AutopilotEndpoint(_Served):
     """One drone's simulated autopilot on a real socket.
 
     ``port`` is the port ground tools use: the TCP port they connect to (ArduPilot
@@ -539,27 +577,8 @@ class AutopilotEndpoint:
                     self._mav.send(msg)
             self._link.flush()
 
-    def start(self) -> None:
-        """Serve in a background thread (physics at the site's physics_hz)."""
-        self._new_runner().start()
-
-    def serve_forever(self) -> None:
-        """Serve in the calling thread until :meth:`stop` is called from another."""
-        self._new_runner().run()
-
-    def _new_runner(self) -> _Runner:
-        if self._runner is not None:
-            raise RuntimeError(f"endpoint '{self.drone_id}' is already running")
-        self._runner = _Runner([self], self.vehicle.flight.physics_hz,
-                               f"autopilot-{self.drone_id}")
-        return self._runner
-
-    def stop(self) -> None:
-        """Stop serving (if running) and close the sockets."""
-        if self._runner is not None:
-            self._runner.stop()
-            self._runner = None
-        self.close()
+    def _serving(self) -> tuple[list["AutopilotEndpoint"], float, str]:
+        return [self], self.vehicle.flight.physics_hz, f"autopilot-{self.drone_id}"
 
     def close(self) -> None:
         """Close the sockets."""
@@ -1046,7 +1065,7 @@ class _Runner:
             log.exception("%s: endpoint step failed", ep.drone_id)
 
 
-class Fleet:
+class Fleet(_Served):
     """Every drone of a site behind its own simulated autopilot, served by one
     background thread (:meth:`start` / :meth:`stop`, or ``with Fleet(site) as fleet``).
 
@@ -1104,28 +1123,9 @@ class Fleet:
         """Every drone's breach, clamp and refusal counters."""
         return {d: ep.stats() for d, ep in self.endpoints.items()}
 
-    def start(self) -> Self:
-        """Serve every drone in one background thread."""
-        self._new_runner().start()
-        return self
-
-    def serve_forever(self) -> None:
-        """Serve every drone in the calling thread until :meth:`stop` is called."""
-        self._new_runner().run()
-
-    def _new_runner(self) -> _Runner:
-        if self._runner is not None:
-            raise RuntimeError("the fleet is already running")
-        self._runner = _Runner(list(self.endpoints.values()), self.site.flight.physics_hz,
-                               f"autopilots-{self.site.name}")
-        return self._runner
-
-    def stop(self) -> None:
-        """Stop serving and close every socket."""
-        if self._runner is not None:
-            self._runner.stop()
-            self._runner = None
-        self.close()
+    def _serving(self) -> tuple[list[AutopilotEndpoint], float, str]:
+        return (list(self.endpoints.values()), self.site.flight.physics_hz,
+                f"autopilots-{self.site.name}")
 
     def close(self) -> None:
         """Close every endpoint's sockets."""
