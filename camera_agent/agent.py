@@ -171,7 +171,7 @@ class CameraAgent:
         self.frame = s.frame
         pub_estimates.put(encode_estimates(EstimatesMessage(
             sender=self.camera_id, frame=s.frame, cycle_ms=self.cycle_ms, ids=est.ids,
-            global_ids=est.global_ids, x=est.x, P=est.P)))
+            global_ids=est.global_ids, x=est.x, P=est.P, measured=est.measured)))
 
     def _follow_graph(self) -> None:
         """Subscribe to the tracks of exactly the current neighbours."""

@@ -45,6 +45,7 @@ class TrackEstimates:
     global_ids: np.ndarray  # (n,) consensus ids
     x: np.ndarray           # (n, 7)
     P: np.ndarray           # (n, 7, 7)
+    measured: np.ndarray    # (n,) bool: the camera's own detections updated it lately
 
 
 @dataclass
@@ -84,7 +85,8 @@ def _held(ids: np.ndarray, pool: np.ndarray) -> np.ndarray:
 def _estimates(tracks: TrackSet) -> TrackEstimates:
     idx = tracks.reportable()
     return TrackEstimates(tracks.ids[idx].copy(), tracks.global_ids[idx].copy(),
-                          tracks.x[idx].copy(), tracks.P[idx].copy())
+                          tracks.x[idx].copy(), tracks.P[idx].copy(),
+                          tracks.measured_recently(idx))
 
 
 class CameraTracker:
@@ -97,6 +99,7 @@ class CameraTracker:
         self.tracks = TrackSet(camera_id, config, feature_dim)
         self.timings = Timings()
         self._own = Contributions.empty()
+        self._senders: set[str] = set()
 
     @property
     def config(self) -> TrackerConfig:
@@ -139,16 +142,21 @@ class CameraTracker:
         t = self.tracks
         contributions = self._own
         linked: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-        for msg in sorted(messages, key=lambda m: m.sender):
-            if len(msg.ids) == 0 or msg.sender == self.camera_id:
+        messages = sorted((m for m in messages if m.sender != self.camera_id),
+                          key=lambda m: m.sender)
+        self._reannounce_to({m.sender for m in messages})
+        lost: list[np.ndarray] = []
+        for msg in messages:
+            if len(msg.ids) == 0:
                 continue
-            link = self._link(msg)
+            link = self._link(msg, lost)
             keep = np.flatnonzero(link >= 0)
             local = link[keep]
             contributions = contributions.concat(Contributions(
                 local, msg.info_vectors[keep].astype(float),
                 msg.info_matrices[keep].astype(float)))
             self._share_identity(msg, keep, local)
+            self._learn_appearance(msg, keep, local)
             linked.append((local, msg.predictions[keep].astype(float), msg.misses[keep]))
         timer.lap("manager", len(t))
         disagreement = np.zeros((len(t), STATE_DIM))
@@ -160,14 +168,26 @@ class CameraTracker:
         # support travels hop by hop along the graph.
         for local, _, misses in linked:
             np.minimum.at(t.misses, local, misses)
-        t.lifecycle()
+        t.lifecycle(_held(t.ids, np.concatenate(lost)) if lost else None)
         self._own = Contributions.empty()
         timer.lap("manager", len(t))
 
+    def _reannounce_to(self, senders: set[str]) -> None:
+        """Appearance is sent once per tracker (sec. 4.3), which assumes fixed
+        neighbours.  On a moving graph (drones, sec. 6.1) a neighbour that joins has
+        missed those announcements, and a tracker it copies from us would have no
+        gallery: nothing would then stop it from taking another person's detection.
+        Links are symmetric, so a sender new this frame is also a new listener: the
+        next message announces every gallery again."""
+        if senders - self._senders:
+            self.tracks.appearance_sent[:] = False
+        self._senders = senders
+
     # -- the distributed tracker manager ---------------------------------------------
-    def _link(self, msg: TrackerMessage) -> np.ndarray:
+    def _link(self, msg: TrackerMessage, lost: list[np.ndarray]) -> np.ndarray:
         """Local tracker index for every tracker of ``msg``; creates local trackers for
-        the neighbour's trackers that match none (sec. 4.3)."""
+        the neighbour's trackers that match none (sec. 4.3).  Appends to ``lost`` the
+        local ids of trackers found to have lost their person."""
         t, cfg, me, sender = self.tracks, self.config, self.camera_id, msg.sender
         n_c = len(msg.ids)
         link = np.full(n_c, -1)
@@ -205,6 +225,7 @@ class CameraTracker:
                                         cfg.dtm_appearance_gate + 1e-9)
             r, c = lda.assign(cost)
             link[free_c[c]] = free_l[r]
+        lost.append(self._release_stale_ids(msg, link))
         # 3. Births from neighbours' trackers that match none of ours.
         speed = np.linalg.norm(x_c[:, 5:7], axis=1)
         born = np.flatnonzero((link < 0) & (msg.misses <= cfg.neighbour_birth_misses)
@@ -212,6 +233,29 @@ class CameraTracker:
         if len(born):
             link[born] = self._birth_from_neighbour(msg, born)
         return link
+
+    def _release_stale_ids(self, msg: TrackerMessage, link: np.ndarray) -> np.ndarray:
+        """A local tracker that holds the consensus id of a neighbour's tracker but is
+        not linked to it, lies more than ``link_break_m`` from it and is less supported
+        than it (more misses) has lost that person: it drifted off on a bad
+        measurement and its links broke.  Left alone it would keep the id from the
+        tracker now following the person (``_share_identity`` refuses ids held here),
+        so the person would carry two ids, and it would wander on its stale velocity
+        until it died, picking up false detections.  It gives up the id at once (a
+        fresh one of its own, so births this frame do not clash) and is dropped at the
+        end of the cycle; its local ids are returned.  People crossing are close and
+        both supported, so this cannot pass an id between them."""
+        t = self.tracks
+        if len(t) == 0:
+            return np.zeros(0, dtype=np.int64)
+        j, s = np.nonzero(msg.global_ids[:, None] == t.global_ids[None, :])
+        stale = ((link[j] != s) & (t.misses[s] > msg.misses[j])
+                 & (np.diagonal(self._state_distance(t.x[s], msg.predictions[j].astype(float)))
+                    > self.config.link_break_m))
+        s = np.unique(s[stale])
+        t.global_ids[s] = t.fresh_global_ids(len(s))
+        t.births[s] = t.frame
+        return t.ids[s].copy()
 
     def _state_distance(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """The manager's Euclidean distance (sec. 4.3), in metres, between trackers
@@ -235,18 +279,38 @@ class CameraTracker:
                     feats.astype(np.float32), t.gallery[rows], t.gallery_valid[rows]).min(axis=1)
         return s_a
 
-    def _birth_from_neighbour(self, msg: TrackerMessage, born: np.ndarray) -> np.ndarray:
-        """Local trackers initialised from a neighbour's: its prediction, identity,
-        look-up table and, when it was sent, its gallery."""
-        t = self.tracks
-        B, D = self.config.gallery_budget, t.feature_dim
-        gallery = np.zeros((len(born), B, D), np.float32)
-        valid = np.zeros((len(born), B), bool)
-        for r, j in enumerate(born):
+    def _announced_galleries(self, msg: TrackerMessage, rows: np.ndarray
+                             ) -> tuple[np.ndarray, np.ndarray]:
+        """Galleries (k, B, D) and their valid slots for the trackers ``rows`` of
+        ``msg`` (empty where the neighbour announced none)."""
+        B, D = self.config.gallery_budget, self.tracks.feature_dim
+        gallery = np.zeros((len(rows), B, D), np.float32)
+        valid = np.zeros((len(rows), B), bool)
+        for r, j in enumerate(rows):
             feats = msg.appearance.get(int(msg.ids[j]))
             if feats is not None and len(feats):
                 g = min(len(feats), B)
                 gallery[r, :g], valid[r, :g] = feats[:g], True
+        return gallery, valid
+
+    def _learn_appearance(self, msg: TrackerMessage, keep: np.ndarray, local: np.ndarray
+                          ) -> None:
+        """A linked tracker that has no gallery yet takes the one its neighbour
+        announces (a copy made before the neighbour re-announced, see
+        :meth:`_reannounce_to`)."""
+        t = self.tracks
+        blank = ~t.gallery_valid[local].any(axis=1)
+        announced = np.array([int(i) in msg.appearance for i in msg.ids[keep]], dtype=bool)
+        rows, targets = keep[blank & announced], local[blank & announced]
+        if len(rows):
+            t.gallery[targets], t.gallery_valid[targets] = self._announced_galleries(msg, rows)
+            t.appearance_sent[targets] = False
+
+    def _birth_from_neighbour(self, msg: TrackerMessage, born: np.ndarray) -> np.ndarray:
+        """Local trackers initialised from a neighbour's: its prediction, identity,
+        look-up table and, when it was sent, its gallery."""
+        t = self.tracks
+        gallery, valid = self._announced_galleries(msg, born)
         P = np.broadcast_to(np.diag(NEIGHBOUR_PRIOR_STD ** 2), (len(born), STATE_DIM, STATE_DIM))
         lookups = [dict(msg.lookup.get(int(msg.ids[j]), {})) for j in born]
         # An id already held here belongs to another person (see _share_identity):
@@ -257,8 +321,9 @@ class CameraTracker:
                     births=np.where(clash, t.frame, msg.births[born]),
                     gallery=gallery, gallery_valid=valid, lookups=lookups)
         t.misses[new] = msg.misses[born]
-        # Announced by the neighbour already; we have nothing of our own to add yet.
-        t.appearance_sent[new] = True
+        # appearance_sent stays False: our next message relays the gallery to our own
+        # neighbours, which the original announcer need not reach (a line of cameras,
+        # a drone linked only to its closest camera).
         return new
 
     def _share_identity(self, msg: TrackerMessage, keep: np.ndarray, local: np.ndarray

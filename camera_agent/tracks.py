@@ -105,6 +105,7 @@ class TrackSet:
     confirmed: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     last_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     last_time: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    last_frame: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     gallery: np.ndarray | None = None        # (n, B, D) float32
     gallery_valid: np.ndarray | None = None  # (n, B) bool
     gallery_scores: np.ndarray | None = None  # (n, B)
@@ -127,7 +128,7 @@ class TrackSet:
         return len(self.ids)
 
     _PER_TRACK = ("ids", "global_ids", "births", "x", "P", "hits", "misses", "confirmed",
-                  "last_xy", "last_time", "gallery", "gallery_valid", "gallery_scores",
+                  "last_xy", "last_time", "last_frame", "gallery", "gallery_valid", "gallery_scores",
                   "gallery_assoc", "gallery_own", "appearance_sent")
 
     # -- membership ------------------------------------------------------------------
@@ -160,6 +161,7 @@ class TrackSet:
             "confirmed": np.full(n, confirmed),
             "last_xy": np.full((n, 2), np.nan) if last_xy is None else last_xy,
             "last_time": np.full(n, last_time),
+            "last_frame": np.full(n, -1 if np.isnan(last_time) else self.frame, dtype=np.int64),
             "gallery": np.zeros((n, B, D), np.float32) if gallery is None else gallery,
             "gallery_valid": np.zeros((n, B), bool) if gallery_valid is None else gallery_valid,
             "gallery_scores": np.zeros((n, B)),
@@ -178,6 +180,13 @@ class TrackSet:
 
     def _own_ids(self, ids: np.ndarray) -> np.ndarray:
         return (global_id_base(self.owner) + ids).astype(np.int64)
+
+    def fresh_global_ids(self, n: int) -> np.ndarray:
+        """``n`` consensus ids of our own that no tracker has held: they take numbers
+        from the local id counter, which skips them."""
+        ids = np.arange(self.next_id, self.next_id + n, dtype=np.int64)
+        self.next_id += n
+        return self._own_ids(ids)
 
     # -- the cycle -------------------------------------------------------------------
     def predict(self, frame: int, time: float) -> None:
@@ -216,8 +225,12 @@ class TrackSet:
                                  meas.z[:, :2], meas.R[:, :2, :2])
         # A tracker that only follows its neighbours by consensus (eq. 5 moves x̄ but
         # never shrinks P̄) grows a huge covariance; the metric cap keeps its
-        # Mahalanobis gate from swallowing detections of people far away.
-        near = lda.euclidean_xy(self.x[:, POSITION], meas.z[:, :2]) < cfg.lda_max_distance_m
+        # Mahalanobis gate from swallowing detections of people far away.  For such a
+        # copy of a neighbour's tracker that came without a gallery, nothing but
+        # geometry vouches for a pair, so the cap is the manager's linking distance.
+        blank_copy = (self.last_frame < 0) & ~self.gallery_valid.any(axis=1)
+        cap = np.where(blank_copy, cfg.dtm_gate_m, cfg.lda_max_distance_m)
+        near = lda.euclidean_xy(self.x[:, POSITION], meas.z[:, :2]) < cap[:, None]
         d_m = np.where(near, d_m, np.inf)
         s_d = lda.geometric_similarity(d_m, cfg.lda_alpha, cfg.lda_gate)
         s_a = lda.appearance_similarity(meas.features, self.gallery, self.gallery_valid)
@@ -275,6 +288,7 @@ class TrackSet:
         self.misses[rows] = 0
         self.last_xy[rows] = meas.z[cols, :2]
         self.last_time[rows] = self.time
+        self.last_frame[rows] = self.frame
         clean = meas.isolated[cols]
         rows, cols = rows[clean], cols[clean]
         if len(rows) == 0:
@@ -326,14 +340,17 @@ class TrackSet:
         informed[contributions.owners[np.abs(contributions.U).sum(axis=(1, 2)) > 0]] = True
         self.misses[informed] = 0
 
-    def lifecycle(self) -> None:
+    def lifecycle(self, lost: np.ndarray | None = None) -> None:
         """Confirm trackers with enough hits, merge duplicates, drop tentative ones that
-        missed and confirmed ones lost for too long (see :class:`TrackerConfig`)."""
+        missed, confirmed ones lost for too long (see :class:`TrackerConfig`) and those
+        the mask ``lost`` names."""
         cfg = self.config
         self.confirmed |= self.hits >= cfg.confirm_hits
         alive = np.where(self.confirmed, self.misses <= cfg.max_misses,
                          self.misses <= cfg.tentative_max_misses)
         alive &= ~self.duplicates()
+        if lost is not None:
+            alive &= ~lost
         self.keep(alive)
 
     def duplicates(self) -> np.ndarray:
@@ -385,3 +402,10 @@ class TrackSet:
     def reportable(self) -> np.ndarray:
         """Indices of the trackers a camera reports as its output."""
         return np.flatnonzero(self.confirmed & (self.misses <= self.config.report_max_misses))
+
+    def measured_recently(self, idx: np.ndarray) -> np.ndarray:
+        """Whether this camera's own detections updated each of trackers ``idx`` within
+        the report window (``report_max_misses`` frames), rather than only its
+        neighbours' messages."""
+        last = self.last_frame[idx]
+        return (last >= 0) & (self.frame - last <= self.config.report_max_misses)

@@ -1,5 +1,7 @@
 # The street scene (street-busy) as one container per device: a Zenoh router, the
-# simulator, three camera agents and the evaluator, all from one image.
+# simulator (which also plays the two drones' autopilots, ArduPilot style, MAVLink over
+# TCP 5760 and 5770), three camera agents, two drone agents and the evaluator, all from
+# one image.
 #
 #   docker compose -f deploy/compose.yaml up --build
 #
@@ -67,11 +69,24 @@ services:
     <<: *agent
     command: ["camera", "street-busy", "--id", "cam3", "--deadline-ms", "100"]
 
+  # Each drone agent connects to its autopilot (here the simulator's; on a real drone,
+  # e.g. --mavlink /dev/ttyAMA0,921600 to the flight controller), waits until it is
+  # healthy, takes off and hovers over the scene centre while it tracks on the mesh.
+  drone1:
+    <<: *agent
+    command: ["drone", "street-busy", "--id", "drone1", "--mavlink", "tcp:sim:5760"]
+
+  drone2:
+    <<: *agent
+    command: ["drone", "street-busy", "--id", "drone2", "--mavlink", "tcp:sim:5770"]
+
   sim:
     <<: *agent
     # waits (up to --wait-agents seconds) for the evaluator and every camera, then
-    # steps frame by frame
-    command: ["sim", "street-busy", "--seed", "0", "--no-drones", "--wait-agents", "120"]
+    # steps frame by frame, at most at the frame rate while drones fly; serves the
+    # autopilots on all interfaces so that the drone containers reach them
+    command: ["sim", "street-busy", "--seed", "0", "--wait-agents", "120",
+              "--mavlink-host", "0.0.0.0", "--mavlink-base-port", "5760"]
 
 volumes:
   results:

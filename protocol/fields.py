@@ -27,10 +27,11 @@ from pydantic import (
 )
 from pydantic_core import core_schema
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 """Version of the wire format; bump it whenever a field changes meaning or layout.
 (2: look-up tables travel as columns, and every message names its kind.  3: tracker
-messages send u and U only for the rows that carry information.)"""
+messages send u and U only for the rows that carry information.  4: estimates say which
+trackers the agent measured itself.)"""
 
 SYMMETRY_RTOL = 1e-5
 """Allowed asymmetry of a symmetric matrix field, relative to its largest entry.
@@ -165,6 +166,21 @@ def _int_array(value: Any, dtype: np.dtype, what: str) -> np.ndarray:
     return array.astype(dtype)
 
 
+def _bool_array(value: Any, what: str) -> np.ndarray:
+    """A bool copy of ``value``, refusing numbers and (from the wire) bytes other than
+    0 and 1, which would not re-encode to the same bytes."""
+    try:
+        array = np.asarray(value)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"{what}: not convertible to an array ({exc})") from None
+    if array.size:
+        if array.dtype.kind != "b":
+            raise ValueError(f"{what}: expected booleans, got dtype {array.dtype}")
+        if (array.view(np.uint8) > 1).any():
+            raise ValueError(f"{what}: booleans must be bytes 0 or 1")
+    return array.astype(bool)
+
+
 @dataclass(frozen=True)
 class Array:
     """Annotation of an array field: ``Annotated[np.ndarray, Array(np.float64, ("n", 4))]``.
@@ -197,6 +213,8 @@ class Array:
         dtype = np.dtype(self.dtype)
         if dtype.kind == "f":
             array = float_array(value, dtype, name)
+        elif dtype.kind == "b":
+            array = _bool_array(value, name)
         else:
             array = _int_array(value, dtype, name)
         if array.size == 0 and not self._fits(array.shape):

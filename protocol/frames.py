@@ -43,6 +43,7 @@ estimates   s     sender              str
 \           g     global_ids          bin, n x <i8
 \           x     x                   bin, n x 7 x <f8
 \           P     P                   bin, n x 28 x <f8 (row-major upper triangle)
+\           m     measured            bin, n x |b1 (bytes 0 or 1)
 control     e     event               str, ``"start"`` or ``"end"``
 \           n     frames              int
 \           r     seed                int
@@ -161,6 +162,9 @@ class EstimatesMessage(WireModel):
     """Filtered state (x, y, z, w, h, vx, vy)."""
     P: Annotated[np.ndarray, Array(np.float64, ("n", STATE_DIM, STATE_DIM), symmetric=True)]
     """State covariance, exactly symmetric."""
+    measured: Annotated[np.ndarray, Array(np.bool_, ("n",))]
+    """Whether the agent's own detections updated the tracker lately (only those count
+    in the network's ground-plane tracks, see ``services.evaluator.network_tracks``)."""
 
     def __len__(self) -> int:
         return int(self.ids.shape[0])
@@ -239,6 +243,7 @@ _ESTIMATES = Layout(
     Blob("g", "global_ids"),
     Blob("x", "x"),
     Blob("P", "P"),
+    Blob("m", "measured"),
 )
 _CONTROL = Layout(
     ControlMessage,

@@ -119,7 +119,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from sim_bridge.publisher import MavlinkSettings, run_sim
     site = load_site(args.scene)
     mavlink = None if args.no_drones or not site.drones else MavlinkSettings(
-        args.autopilot, args.mavlink_base_port)
+        args.autopilot, args.mavlink_base_port, args.mavlink_host)
     return run_sim(site, args.seed, args.frames, _settings(args, site), args.wait_agents,
                    args.step_timeout, args.realtime, mavlink=mavlink)
 
@@ -190,7 +190,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     scenes = args.scenes.split(",") if args.scenes else SEQUENCES
     for scene in scenes:
         load_site(scene)  # fail early, before hours of work, on a bad name
-    print(main_report(args.seeds, args.jobs, args.json, scenes))
+    print(main_report(args.seeds, args.jobs, args.json, scenes, args.drones))
     return 0
 
 
@@ -246,6 +246,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="drones' MAVLink ports: ArduPilot style drone i on TCP P + 10 i "
                           "(default 5760; 0 = free ports, printed), PX4 style drone i sends "
                           "to UDP P + i (default 14540)")
+    sim.add_argument("--mavlink-host", default="127.0.0.1", metavar="ADDR",
+                     help="address the drones' endpoints bind (default 127.0.0.1; 0.0.0.0 "
+                          "serves drone agents on other hosts or containers)")
     sim.add_argument("--autopilot", choices=("ardupilot", "px4"), default=None,
                      help="MAVLink conventions of the drones' endpoints (default: the "
                           "site's [flight] autopilot)")
@@ -334,6 +337,9 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--jobs", type=_positive, default=2)
     rep.add_argument("--scenes", help="comma-separated scene names (default: the six)")
     rep.add_argument("--json", metavar="PATH", help="write every run's metrics as JSON")
+    rep.add_argument("--drones", type=_integer_at_least(0), default=0, metavar="N",
+                     help="also run collaborative with N drones flying, on the scenes "
+                          "that have them")
     rep.set_defaults(func=cmd_report)
     return parser
 

@@ -32,12 +32,12 @@ END_GRACE_S = 3.0
 
 
 def _estimates(msg) -> TrackEstimates:
-    return TrackEstimates(msg.ids, msg.global_ids, msg.x, msg.P)
+    return TrackEstimates(msg.ids, msg.global_ids, msg.x, msg.P, msg.measured)
 
 
 def _empty() -> TrackEstimates:
     return TrackEstimates(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 7)),
-                          np.zeros((0, 7, 7)))
+                          np.zeros((0, 7, 7)), np.zeros(0, bool))
 
 
 class MeshEvaluator:

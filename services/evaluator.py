@@ -45,16 +45,24 @@ def hypothesis_boxes(camera: PinholeCamera, est: TrackEstimates, max_range: floa
 
 
 def network_tracks(estimates: dict[str, TrackEstimates]) -> tuple[np.ndarray, np.ndarray]:
-    """The network's ground-plane tracks: every camera's reported trackers grouped by
-    consensus id, each group's position the information-weighted mean of its members
-    (sum P^-1)^-1 sum P^-1 x, so a camera that only coasts on a person counts little."""
+    """The network's ground-plane tracks: the trackers each camera reports *and
+    measured itself lately*, grouped by consensus id, each group's position the
+    information-weighted mean of its members (sum P^-1)^-1 sum P^-1 x.
+
+    A camera also reports trackers it only knows from its neighbours (its image-plane
+    output should show a person hidden in its view).  On the ground plane such a copy
+    adds nothing the measuring camera does not report already, and it can only do
+    harm: a copy that lags or drifts, or whose consensus id has not yet converged
+    (more so on a moving graph, sec. 6.1), would count as a second person.  So every
+    network track is vouched for by a camera that sees the person."""
     if not estimates:
         return np.zeros(0, dtype=np.int64), np.zeros((0, 2))
-    gids = np.concatenate([e.global_ids for e in estimates.values()])
+    measured = np.concatenate([e.measured for e in estimates.values()])
+    gids = np.concatenate([e.global_ids for e in estimates.values()])[measured]
     if len(gids) == 0:
         return gids, np.zeros((0, 2))
-    xy = np.concatenate([e.x[:, :2] for e in estimates.values()])
-    info = np.linalg.inv(np.concatenate([e.P[:, :2, :2] for e in estimates.values()]))
+    xy = np.concatenate([e.x[:, :2] for e in estimates.values()])[measured]
+    info = np.linalg.inv(np.concatenate([e.P[:, :2, :2] for e in estimates.values()])[measured])
     uniq, inverse = np.unique(gids, return_inverse=True)
     info_sum = np.zeros((len(uniq), 2, 2))
     vec_sum = np.zeros((len(uniq), 2))

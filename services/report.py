@@ -29,14 +29,20 @@ PAPER_TABLE2 = {
 }
 
 
-def _one(job: tuple[str, str, int]) -> dict:
-    scene, mode, seed = job
-    rec = run_scene(load_site(scene), mode, seed)
-    return rec.summary()
+def _one(job: tuple[str, str, int, int]) -> dict:
+    scene, mode, seed, drones = job
+    rec = run_scene(load_site(scene), mode, seed, drones=drones)
+    return rec.summary() | {"flying": drones}
 
 
-def run_grid(scenes, modes, seeds, jobs: int = 2, progress=None) -> list[dict]:
-    grid = [(s, m, k) for s in scenes for m in modes for k in seeds]
+def run_grid(scenes, modes, seeds, jobs: int = 2, progress=None, drones: int = 0
+             ) -> list[dict]:
+    """Every scene x mode x seed; with ``drones``, also collaborative with that many
+    drones flying (centre-hover rule) on the scenes that have them."""
+    grid = [(s, m, k, 0) for s in scenes for m in modes for k in seeds]
+    if drones:
+        grid += [(s, "collaborative", k, drones) for s in scenes
+                 if len(load_site(s).drones) >= drones for k in seeds]
     out = []
     with ProcessPoolExecutor(max_workers=jobs) as pool:
         for done, res in enumerate(pool.map(_one, grid), 1):
@@ -50,7 +56,7 @@ def summarize(results: list[dict]) -> dict:
     """Mean over seeds per (scene, mode) of the image-plane median and ground plane."""
     table: dict = {}
     for r in results:
-        key = (r["scene"], r["mode"])
+        key = (r["scene"], row_label(r["mode"], r.get("flying", 0)))
         img = r["tracking"]["image_plane"]["median"]
         gnd = r["tracking"]["ground_plane"]
         table.setdefault(key, []).append(
@@ -58,12 +64,17 @@ def summarize(results: list[dict]) -> dict:
     return {k: np.mean(v, axis=0).tolist() + [len(v)] for k, v in table.items()}
 
 
+def row_label(mode: str, drones: int) -> str:
+    return f"{mode} + {drones} drones" if drones else mode
+
+
 def markdown(summary: dict) -> str:
     scenes = sorted({k[0] for k in summary}, key=lambda s: (SEQUENCES + (s,)).index(s))
     lines = ["| sequence | mode | MOTA | IDF1 | MOTP | ground MOTA | ground IDF1 | paper MOTA / IDF1 / MOTP |",
              "|---|---|---|---|---|---|---|---|"]
+    labels = list(MODES) + sorted({k[1] for k in summary} - set(MODES))
     for s in scenes:
-        for m in MODES:
+        for m in labels:
             if (s, m) not in summary:
                 continue
             v = summary[(s, m)]
@@ -74,9 +85,11 @@ def markdown(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def main_report(seeds: int, jobs: int, json_path: str | None, scenes=SEQUENCES) -> str:
+def main_report(seeds: int, jobs: int, json_path: str | None, scenes=SEQUENCES,
+                drones: int = 0) -> str:
     from .cli import Progress
-    results = run_grid(scenes, MODES, range(seeds), jobs, Progress("report", unit="runs"))
+    results = run_grid(scenes, MODES, range(seeds), jobs, Progress("report", unit="runs"),
+                       drones)
     if json_path:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         Path(json_path).write_text(json.dumps(results, indent=1))

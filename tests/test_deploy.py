@@ -25,7 +25,7 @@ DOCKERFILE = DEPLOY / "Dockerfile"
 SYSTEMD = DEPLOY / "systemd"
 ZENOH = DEPLOY / "zenoh"
 
-MESH_SERVICES = {"router", "sim", "cam1", "cam2", "cam3", "evaluator"}
+MESH_SERVICES = {"router", "sim", "cam1", "cam2", "cam3", "drone1", "drone2", "evaluator"}
 SCENE = "street-busy"
 
 
@@ -145,23 +145,38 @@ def test_compose_builds_the_image_from_the_repository(compose):
 def test_compose_commands_are_valid(compose):
     site = load_site(SCENE)
     cameras = {c.id for c in site.cameras}
-    seen_cameras = set()
+    drones = [d.id for d in site.drones]
+    seen_cameras, seen_drones, sims = set(), {}, []
     for name, service in compose["services"].items():
         args = parse_cli(service_argv(name, service), name)
         if args.command == "router":
             assert args.listen == "tcp/0.0.0.0:7447", name
             continue
-        assert args.command in ("sim", "camera", "evaluate"), f"{name}: {args.command}"
+        assert args.command in ("sim", "camera", "drone", "evaluate"), f"{name}: {args.command}"
         assert load_site(args.scene).name == site.name, f"{name}: site {args.scene}"
         if args.command == "camera":
             assert args.id in cameras, f"{name}: camera {args.id} is not in {SCENE}"
             assert args.id not in seen_cameras, f"{name}: second agent for {args.id}"
             seen_cameras.add(args.id)
+        if args.command == "drone":
+            assert args.id in drones, f"{name}: drone {args.id} is not in {SCENE}"
+            assert args.id not in seen_drones, f"{name}: second agent for {args.id}"
+            assert args.goto is None, f"{name}: a mesh drone does not --goto"
+            seen_drones[args.id] = args.mavlink
+        if args.command == "sim":
+            sims.append(args)
         assert environment(service).get("OMMATIDIA_CONNECT") == "tcp/router:7447", name
         depends = service.get("depends_on") or {}
         assert "router" in depends, f"{name}: does not depend on the router"
     # the sim waits for every camera of the site: each needs its agent
     assert seen_cameras == cameras
+    # one sim serves every drone's autopilot (ArduPilot style: TCP base + 10 i, on all
+    # interfaces) and each drone agent connects to its own
+    (sim,) = sims
+    assert not sim.no_drones and sim.mavlink_host == "0.0.0.0"
+    assert (sim.autopilot or site.flight.autopilot) == "ardupilot"
+    base = sim.mavlink_base_port or 5760
+    assert seen_drones == {d: f"tcp:sim:{base + 10 * i}" for i, d in enumerate(drones)}
 
 
 def test_compose_router_config_is_mounted(compose):
@@ -236,26 +251,53 @@ def check_service_section(units: dict[str, list[str]], name: str) -> None:
     assert units.get("Install.WantedBy") == ["multi-user.target"], name
 
 
-def test_camera_unit_runs_a_camera_of_the_site():
-    units = unit_entries(SYSTEMD / "ommatidia-camera@.service")
-    check_service_section(units, "camera unit")
-    assert units["Service.EnvironmentFile"] == ["/etc/ommatidia/camera.env"]
+def check_agent_unit(unit: str, env_example: str, instance: str, extra_var: str,
+                     extra: str) -> list:
+    """The parsed `ommatidia` command lines of an agent unit, as systemd runs it for
+    ``instance`` with the example environment, without and with ``extra`` flags."""
+    units = unit_entries(SYSTEMD / unit)
+    check_service_section(units, unit)
+    assert units["Service.EnvironmentFile"] == [f"/etc/ommatidia/{env_example.split('.')[0]}.env"]
     (exec_start,) = units["Service.ExecStart"]
-    example = env_file((SYSTEMD / "camera.env.example").read_text())
+    assert "--id %i" in exec_start
+    example = env_file((SYSTEMD / env_example).read_text())
     assert {"OMMATIDIA_SITE", "OMMATIDIA_CONNECT"} <= example.keys()
     site_file = str(SCENES_DIR / f"{SCENE}.toml")
-    for extra in ("", "--deadline-ms 150 --realtime"):
+    parsed = []
+    for more in ("", extra):
         env = {**example, "OMMATIDIA_SITE": site_file}
-        if extra:
-            env["OMMATIDIA_CAMERA_ARGS"] = extra
-        argv = expand(exec_start, env, instance="cam2")
+        if more:
+            env[extra_var] = more
+        argv = expand(exec_start, env, instance=instance)
         assert argv[0] == "/opt/ommatidia/bin/ommatidia"
-        args = parse_cli(argv[1:], "ommatidia-camera@cam2.service")
-        assert args.command == "camera" and args.id == "cam2"
-        assert args.scene == site_file
-        assert "cam2" in {c.id for c in load_site(args.scene).cameras}
-        assert args.realtime == bool(extra)
-    assert "--id %i" in exec_start
+        args = parse_cli(argv[1:], f"{unit} ({instance})")
+        assert args.id == instance and args.scene == site_file
+        parsed.append(args)
+    return parsed
+
+
+def test_camera_unit_runs_a_camera_of_the_site():
+    plain, extra = check_agent_unit("ommatidia-camera@.service", "camera.env.example", "cam2",
+                                    "OMMATIDIA_CAMERA_ARGS", "--deadline-ms 150 --realtime")
+    assert plain.command == extra.command == "camera"
+    assert "cam2" in {c.id for c in load_site(plain.scene).cameras}
+    assert not plain.realtime and extra.realtime
+
+
+def test_drone_unit_runs_a_drone_of_the_site():
+    plain, extra = check_agent_unit("ommatidia-drone@.service", "drone.env.example", "drone1",
+                                    "OMMATIDIA_DRONE_ARGS", "--on-exit hold --viewpoints mesh")
+    assert plain.command == extra.command == "drone"
+    assert "drone1" in {d.id for d in load_site(plain.scene).drones}
+    example = env_file((SYSTEMD / "drone.env.example").read_text())
+    assert plain.mavlink == example["OMMATIDIA_MAVLINK"]
+    assert (plain.on_exit, extra.on_exit) == ("land", "hold")
+    assert extra.viewpoints == "mesh"
+    # SIGTERM makes the agent land: systemd must wait for a landing from the ceiling
+    units = unit_entries(SYSTEMD / "ommatidia-drone@.service")
+    flight = load_site(plain.scene).flight
+    landing_s = flight.max_altitude_m / flight.land_speed_m_s
+    assert float(units["Service.TimeoutStopSec"][0]) >= landing_s + 10.0
 
 
 def test_camera_env_example_endpoints():

@@ -112,6 +112,74 @@ def test_appearance_is_sent_once_and_seeds_the_neighbours_gallery():
     np.testing.assert_allclose(b.gallery[0][b.gallery_valid[0]][0], features([5])[0])
 
 
+def test_galleries_travel_hop_by_hop_and_copies_are_not_measured():
+    cams = {"c1": camera(0, 0, 0), "c2": camera(40, 0, 0), "c3": camera(80, 0, 0)}
+    graph = {"c1": ["c2"], "c2": ["c1", "c3"], "c3": ["c2"]}
+    trackers = make(cams)
+    for k in range(8):
+        step(trackers, cams, graph, ([3], walk([95, 2], [0.8, 0.3], k)[None], {"c3"}), k)
+    c1 = trackers["c1"].tracks
+    # c3 announces to c2 only; c2 relays its copy's gallery, so c1 can check appearance
+    assert len(c1) == 1 and c1.gallery_valid[0].any()
+    np.testing.assert_allclose(c1.gallery[0][c1.gallery_valid[0]][0], features([3])[0])
+    # only c3 measured the person: the copies are reported, but as not measured
+    assert [bool(trackers[c].estimates().measured[0]) for c in cams] == [False, False, True]
+
+
+def test_a_new_neighbour_gets_every_gallery_again():
+    cams = {"a": camera(0, 0, 0), "b": camera(0, 0, 0)}
+    trackers = make(cams)
+    person = lambda k: ([4], walk([20, 0], [0.3, 0], k)[None], {"b"})
+    for k in range(5):  # b tracks the person and announces it to nobody
+        step(trackers, cams, {}, person(k), k)
+    assert not trackers["b"].outgoing().appearance  # announced already
+    for k in range(5, 8):  # a drone flies in: a and b are neighbours from now on
+        step(trackers, cams, {"a": ["b"], "b": ["a"]}, person(k), k)
+    a = trackers["a"].tracks
+    # a copied b's tracker on the first linked frame, without a gallery; b's next
+    # message announced the gallery again and the copy took it
+    assert len(a) == 1 and a.gallery_valid[0].any()
+    assert a.global_ids[0] == trackers["b"].tracks.global_ids[0]
+
+
+def test_a_tracker_that_lost_its_person_gives_up_the_id():
+    cams = {"a": camera(0, 0, 0), "b": camera(0, 0, 0)}
+    graph = {"a": ["b"], "b": ["a"]}
+    trackers = make(cams)
+    for k in range(6):
+        step(trackers, cams, graph, ([2], walk([20, 0], [0.4, 0], k)[None], {"a", "b"}), k)
+    a, b = trackers["a"].tracks, trackers["b"].tracks
+    gid = int(b.global_ids[0])
+    assert a.global_ids.tolist() == [gid]
+    # A bad measurement threw a's tracker 5 m off and its links broke; from now on
+    # only b sees the person.
+    a.x[0, :2] += [0.0, 5.0]
+    a.lookup[0] = {"a": int(a.ids[0])}
+    b.lookup[0] = {"b": int(b.ids[0])}
+    lost = int(a.ids[0])
+    step(trackers, cams, graph, ([2], walk([20, 0], [0.4, 0], 6)[None], {"b"}), 6)
+    assert lost not in a.ids
+    # the person's id lives on at a, on a copy of b's tracker where the person is
+    assert a.global_ids.tolist() == [gid]
+    np.testing.assert_allclose(a.x[0, :2], walk([20, 0], [0.4, 0], 6), atol=0.3)
+
+
+def test_a_copy_without_gallery_claims_only_near_detections():
+    cfg = TrackerConfig()
+    cams = {"a": camera(0, 0, 0)}
+    for offset, claimed in ((0.5 * cfg.dtm_gate_m, True), (1.5 * cfg.dtm_gate_m, False)):
+        tr = make(cams)["a"]
+        tr.observe(0, 0.0, cams["a"], *nothing())
+        # a neighbour's copy: huge covariance (consensus never shrinks it), no gallery
+        P = np.diag([9.0, 9.0, 0.04, 0.04, 0.09, 2.0, 2.0])
+        tr.tracks.add(np.array([[20.0, 0.0, 0.0, 0.6, 1.8, 0.0, 0.0]]), P[None],
+                      confirmed=True)
+        tr.observe(1, DT, cams["a"], *detections(cams["a"], ([8], np.array([[20.0 + offset, 0.0]]))))
+        t = tr.tracks
+        assert bool(t.misses[0] == 0) is claimed, offset
+        assert len(t) == (1 if claimed else 2), offset  # else a new tentative tracker
+
+
 def test_single_false_detection_never_becomes_a_reported_track():
     cams = {"a": camera(0, 0, 0)}
     trackers = make(cams)

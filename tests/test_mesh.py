@@ -2,9 +2,11 @@
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -280,14 +282,29 @@ def test_ctrl_c_on_up_scores_what_arrived_and_leaves_no_orphans(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "street-crowd",
                              "--json", str(tmp_path / "m.json")], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
+    # Ctrl-C once the evaluator has scored a few frames (start-up time varies with the
+    # machine's load), read from the progress line.
+    scored = threading.Event()
+    err: list[str] = []
+
+    def watch():
+        for chunk in iter(lambda: proc.stderr.read(64), ""):
+            err.append(chunk)
+            frames = re.findall(r"(\d+)/500 frames", "".join(err)[-400:])
+            if frames and int(frames[-1]) >= 5:
+                scored.set()
+
+    reader = threading.Thread(target=watch, daemon=True)
+    reader.start()
     try:
-        time.sleep(10.0)
+        assert scored.wait(120), "".join(err)[-2000:]
         proc.send_signal(signal.SIGINT)
         code = proc.wait(60)
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert code == 130, proc.stderr.read()[-2000:]
+    reader.join(5)
+    assert code == 130, "".join(err)[-2000:]
     data = json.loads((tmp_path / "m.json").read_text())
     assert data["interrupted"] is True and 0 < data["frames"] < 500
     time.sleep(0.5)

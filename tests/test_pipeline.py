@@ -10,13 +10,14 @@ from services.pipeline import run_scene
 from sim_bridge.site import load_site
 
 
-def estimates(gids, xy, var):
+def estimates(gids, xy, var, measured=True):
     n = len(gids)
     x = np.zeros((n, 7))
     x[:, :2] = xy
     x[:, 3], x[:, 4] = 0.6, 1.8
     P = np.eye(7) * np.asarray(var, dtype=float).reshape(-1, 1, 1)
-    return TrackEstimates(np.arange(n), np.asarray(gids, dtype=np.int64), x, P)
+    return TrackEstimates(np.arange(n), np.asarray(gids, dtype=np.int64), x, P,
+                          np.broadcast_to(np.asarray(measured, bool), (n,)).copy())
 
 
 def test_network_tracks_weigh_cameras_by_information():
@@ -25,6 +26,15 @@ def test_network_tracks_weigh_cameras_by_information():
     ids, xy = network_tracks({"a": a, "b": b})
     assert ids.tolist() == [7, 9]
     np.testing.assert_allclose(xy, [[1.0, 0.0], [10.0, 0.0]])
+
+
+def test_network_tracks_leave_out_what_no_camera_measured():
+    a = estimates([7, 9], [[0.0, 0.0], [10.0, 0.0]], [1.0, 1.0], measured=[True, False])
+    b = estimates([7, 8], [[3.0, 0.0], [30.0, 0.0]], [1.0, 1.0], measured=False)
+    ids, xy = network_tracks({"a": a, "b": b})
+    # b's copy of 7 does not pull a's measurement; 8 and 9 are only copies
+    assert ids.tolist() == [7]
+    np.testing.assert_allclose(xy, [[0.0, 0.0]])
 
 
 def test_network_tracks_of_nobody():
@@ -49,3 +59,20 @@ def test_same_seed_same_numbers_and_modes_are_checked():
     assert one == two
     with pytest.raises(ValueError, match="mode must be one of"):
         run_scene(site, "solo", seed=0, frames=1)
+
+
+def test_report_rows_average_seeds_and_keep_drone_runs_apart():
+    from services.report import markdown, summarize
+
+    def result(mode, seed, mota, flying=0):
+        score = {"mota": mota, "idf1": 80.0, "motp": 70.0}
+        return {"scene": "street-busy", "mode": mode, "seed": seed, "flying": flying,
+                "tracking": {"image_plane": {"median": score}, "ground_plane": score}}
+
+    summary = summarize([result("collaborative", 0, 90.0), result("collaborative", 1, 94.0),
+                         result("collaborative", 0, 96.0, flying=2),
+                         result("single-view", 0, 50.0)])
+    assert summary[("street-busy", "collaborative")][0] == 92.0
+    assert summary[("street-busy", "collaborative + 2 drones")][0] == 96.0
+    rows = [line.split(" | ")[1] for line in markdown(summary).splitlines()[2:]]
+    assert rows == ["collaborative", "single-view", "collaborative + 2 drones"]

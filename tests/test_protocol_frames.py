@@ -66,7 +66,7 @@ def make_estimates(n: int, seed: int = 2) -> EstimatesMessage:
     return EstimatesMessage(
         sender="cam2", frame=17, cycle_ms=3.25, ids=np.arange(n) + 100,
         global_ids=rng.integers(0, 1 << 40, size=n), x=rng.normal(size=(n, STATE_DIM)),
-        P=covariance,
+        P=covariance, measured=rng.random(n) < 0.5,
     )
 
 
@@ -181,6 +181,8 @@ def test_decoded_arrays_do_not_alias_the_input_buffer():
         (make_estimates, {"x": np.zeros((2, 7))}, "x: expected 3 rows"),
         (make_estimates, {"ids": [5, 5, 6]}, "ids: local tracker ids must be unique"),
         (make_estimates, {"cycle_ms": -1.0}, "cycle_ms: expected >= 0"),
+        (make_estimates, {"measured": [1, 0, 1]}, "measured: expected booleans"),
+        (make_estimates, {"measured": [True]}, "measured: expected 3 rows"),
     ],
 )
 def test_construction_rejects_invalid_fields(make, change, match):
@@ -262,6 +264,8 @@ def test_oversized_input_is_rejected(kind):
         ("truth", "r", np.full(3, np.nan).tobytes(), "radii: contains NaN"),
         ("estimates", "P", b"\x00" * (3 * 49 * 8), "P.*expected 672 bytes"),
         ("estimates", "x", np.full(21, np.inf).tobytes(), "x: contains NaN or inf"),
+        ("estimates", "m", b"\x01\x02\x00", "measured: booleans must be bytes 0 or 1"),
+        ("estimates", "m", b"\x01", r"measured.*expected 3 bytes \(3 x \|b1\), got 1"),
         ("control", "e", "pause", "event"),
         ("control", "n", -5, "frames: expected >= 0"),
         ("control", "r", True, "seed.*expected int"),

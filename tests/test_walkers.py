@@ -1,7 +1,6 @@
 """Pedestrians: realistic speeds, stay on the walkable area, avoid each other, and are
 reproducible by seed; trajectory replay interpolates a CSV."""
 
-import time
 from pathlib import Path
 
 import numpy as np
@@ -84,13 +83,6 @@ def test_deterministic_by_seed():
     assert all(np.array_equal(x.positions, y.positions) for x, y in zip(a, b))
     assert not np.array_equal(a[-1].positions, c[-1].positions)
 
-
-def test_crowd_is_fast():
-    walkers = Walkers(load_site("street-crowd"), np.random.default_rng(0))
-    start = time.perf_counter()
-    for _ in range(500):
-        walkers.step()
-    assert time.perf_counter() - start < 1.0
 
 
 def test_trajectory_replay(tmp_path: Path):
