@@ -185,4 +185,9 @@ class MeshEvaluator:
                         {"bytes_per_tracker": self.track_bytes / max(self.track_count, 1)},
                         ev.camera_boxes, ev.truth_boxes, ev.network_rows, ev.truth_rows,
                         interrupted=interrupted)
+        reported = {d: sum(d in r for r in self.reports.values()) for d in self.drones}
+        if any(reported.values()):
+            # the drones' own flight figures stay with their agents; here, how many
+            # frames each one's tracks joined the network's
+            rec.drones = {"frames_reported": reported}
         return rec

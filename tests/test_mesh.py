@@ -75,6 +75,22 @@ def test_up_reproduces_run_exactly(tmp_path):
     assert a["tracking"] == b["tracking"]
 
 
+def test_up_flies_drones_that_join_the_tracking(tmp_path):
+    # the simulator serves both drones' autopilots; two `ommatidia drone` processes take
+    # off and track on the mesh while the sequence runs (no faster than real time)
+    mesh = subprocess.run([sys.executable, "-m", "services.cli", "up", "street-busy",
+                           "--drones", "2", "--frames", "24", "--json",
+                           str(tmp_path / "up.json")],
+                          capture_output=True, text=True, timeout=240)
+    assert mesh.returncode == 0, mesh.stderr[-3000:]
+    assert "2 drone agents" in mesh.stderr
+    record = json.loads((tmp_path / "up.json").read_text())
+    assert record["frames"] == 24 and not record["interrupted"]
+    reported = record["drones"]["frames_reported"]
+    assert set(reported) == {"drone1", "drone2"} and min(reported.values()) > 0
+    assert record["tracking"]["ground_plane"]["mota"] > 50.0
+
+
 def test_agents_hear_only_their_neighbours_and_survive_bad_bytes(router):
     # cam1's only neighbour in the street's chain is cam2; cam3 is two hops away.
     cam1 = ommatidia("camera", "street-sparse", "--id", "cam1", "--connect", router)
