@@ -99,7 +99,7 @@ class CameraTracker:
         self.tracks = TrackSet(camera_id, config, feature_dim)
         self.timings = Timings()
         self._own = Contributions.empty()
-        self._senders: set[str] = set()
+        self._heard: dict[str, int] = {}  # neighbour -> the last frame it was heard
 
     @property
     def config(self) -> TrackerConfig:
@@ -178,10 +178,13 @@ class CameraTracker:
         missed those announcements, and a tracker it copies from us would have no
         gallery: nothing would then stop it from taking another person's detection.
         Links are symmetric, so a sender new this frame is also a new listener: the
-        next message announces every gallery again."""
-        if senders - self._senders:
+        next message announces every gallery again.  A neighbour silent for a few
+        frames (a late message) still holds its copies and their galleries; one silent
+        for longer than ``max_misses`` frames has let them die, and counts as new."""
+        frame = self.tracks.frame
+        if any(frame - self._heard.get(s, -np.inf) > self.config.max_misses for s in senders):
             self.tracks.appearance_sent[:] = False
-        self._senders = senders
+        self._heard.update(dict.fromkeys(senders, frame))
 
     # -- the distributed tracker manager ---------------------------------------------
     def _link(self, msg: TrackerMessage, lost: list[np.ndarray]) -> np.ndarray:

@@ -140,6 +140,10 @@ def test_a_new_neighbour_gets_every_gallery_again():
     # message announced the gallery again and the copy took it
     assert len(a) == 1 and a.gallery_valid[0].any()
     assert a.global_ids[0] == trackers["b"].tracks.global_ids[0]
+    # a message of a's that comes late once is no reason to send everything again
+    step(trackers, cams, {"a": ["b"]}, person(8), 8)
+    step(trackers, cams, {"a": ["b"], "b": ["a"]}, person(9), 9)
+    assert not trackers["b"].outgoing().appearance
 
 
 def test_a_tracker_that_lost_its_person_gives_up_the_id():
