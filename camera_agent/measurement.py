@@ -17,6 +17,10 @@ from .geometry import PinholeCamera
 from .kalman import STATE_DIM
 
 
+#: Narrowest box (pixels, either side) that still places a person.
+MIN_BOX_PX = 1.0
+
+
 @dataclass(frozen=True)
 class SensorNoise:
     """What a camera agent knows about its own sensor (defaults: the simulator's)."""
@@ -50,9 +54,17 @@ def cylinder_measurements(camera: PinholeCamera, boxes: np.ndarray, depth: np.nd
     corner); Sigma = J diag(.) J^T, rotated to the world by eq. (2)'s R.  Depth noise
     therefore spreads along the viewing ray, not the optical axis.  Width and height:
     two corners each, plus the relative depth error.
+
+    A box under ``MIN_BOX_PX`` wide or tall (a person at the image border whose box was
+    clipped to a sliver) is dropped: its pixel noise would be zero, R singular, and a
+    tracker born from it could never be updated.
     """
     boxes = np.asarray(boxes, dtype=float).reshape(-1, 4)
     depth = np.asarray(depth, dtype=float).reshape(-1)
+    features = np.asarray(features, dtype=np.float32)
+    usable = ((boxes[:, 2] - boxes[:, 0]) >= MIN_BOX_PX) & ((boxes[:, 3] - boxes[:, 1]) >= MIN_BOX_PX)
+    if not usable.all():
+        boxes, depth, features = boxes[usable], depth[usable], features[usable]
     n = len(boxes)
     cyl = camera.boxes_to_cylinders(boxes, depth)
     box_h = boxes[:, 3] - boxes[:, 1]
@@ -73,8 +85,7 @@ def cylinder_measurements(camera: PinholeCamera, boxes: np.ndarray, depth: np.nd
     size_rel_var = 2.0 * (sigma_px / np.maximum(box_h, 1e-6)) ** 2 + rel_d ** 2
     R[:, 3, 3] = cyl[:, 3] ** 2 * size_rel_var + 1e-4
     R[:, 4, 4] = cyl[:, 4] ** 2 * size_rel_var + 1e-4
-    return Measurements(z=cyl, R=R, boxes=boxes,
-                        features=np.asarray(features, dtype=np.float32),
+    return Measurements(z=cyl, R=R, boxes=boxes, features=features,
                         isolated=boxes_isolated(boxes))
 
 

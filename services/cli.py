@@ -175,6 +175,12 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.policy:
+        from drone_agent.policy import policy_inference_ms
+        print(f"viewpoint policy, one decision (encode + network + viewpoint), one CPU "
+              f"thread: median {policy_inference_ms():.3f} ms for 15 persons and 2 drones "
+              f"(paper: 5 ms)")
+        return 0
     if args.mpc:
         from drone_agent.bench_mpc import main as mpc_benchmark
         mpc_benchmark(["--seeds", "3"])
@@ -185,13 +191,38 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train_policy(args: argparse.Namespace) -> int:
+    from drone_agent.ppo import train
+    bar = Progress("train-policy", unit="steps")
+    last: list = []
+
+    def progress(log) -> None:
+        last[:] = [log]
+        bar(min(log.step, args.steps), args.steps)
+
+    try:
+        train(args.steps, Path(args.out), progress, resume=not args.fresh, seed=args.seed)
+    except KeyboardInterrupt:
+        # the checkpoint of the last finished iteration is on disk: run again to resume
+        ckpt = Path(args.out).with_name(Path(args.out).stem + ".ckpt.pt")
+        print(f"\ninterrupted; the same command resumes from {ckpt}", file=sys.stderr)
+        return 130
+    if last:
+        log = last[0]
+        print(f"{log.step} steps; last iteration: mean return {log.mean_return:.1f}, "
+              f"classified {100 * log.classified_fraction:.0f} %; weights in {args.out}, "
+              f"curve and log beside it (.png, .csv)")
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from .report import SEQUENCES, main_report
     scenes = args.scenes.split(",") if args.scenes else SEQUENCES
     for scene in scenes:
         load_site(scene)  # fail early, before hours of work, on a bad name
-    print(main_report(args.seeds, args.jobs, args.json, scenes, args.drones))
-    return 0
+    text, ok = main_report(args.seeds, args.jobs, args.json, scenes, args.drones)
+    print(text)
+    return 0 if ok else 1
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -330,7 +361,19 @@ def build_parser() -> argparse.ArgumentParser:
                        help="the drones' MPC in closed loop: solve times per solver")
     bench.add_argument("--mesh", action="store_true",
                        help="latency over the mesh for 3 and 12 camera processes instead")
+    bench.add_argument("--policy", action="store_true",
+                       help="the viewpoint policy's inference time per decision")
     bench.set_defaults(func=cmd_bench)
+
+    tp = sub.add_parser("train-policy", help="train the viewpoint policy (PPO), resumable")
+    tp.add_argument("--steps", type=_positive, default=2_000_000,
+                    help="environment steps in total, a resumed run's included")
+    tp.add_argument("--out", default="policy.pt", metavar="PATH",
+                    help="weights (a state_dict); the checkpoint (.ckpt.pt), the log (.csv) "
+                         "and the learning curve (.png) go beside it")
+    tp.add_argument("--seed", type=int, default=0)
+    tp.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint")
+    tp.set_defaults(func=cmd_train_policy)
 
     rep = sub.add_parser("report", help="all sequences x modes x seeds, mean, as a table")
     rep.add_argument("--seeds", type=_positive, default=5)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import sys
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -35,21 +35,35 @@ def _one(job: tuple[str, str, int, int]) -> dict:
     return rec.summary() | {"flying": drones}
 
 
-def run_grid(scenes, modes, seeds, jobs: int = 2, progress=None, drones: int = 0
-             ) -> list[dict]:
+def run_grid(scenes, modes, seeds, jobs: int = 2, progress=None, drones: int = 0,
+             on_result=None) -> tuple[list[dict], list[str]]:
     """Every scene x mode x seed; with ``drones``, also collaborative with that many
-    drones flying (centre-hover rule) on the scenes that have them."""
+    drones flying (centre-hover rule) on the scenes that have them.
+
+    Returns the results (in grid order) and one line per run that failed: a run that
+    raises is reported and the others go on, so hours of work are never lost to one.
+    ``on_result(results so far)`` is called as each run finishes."""
     grid = [(s, m, k, 0) for s in scenes for m in modes for k in seeds]
     if drones:
         grid += [(s, "collaborative", k, drones) for s in scenes
                  if len(load_site(s).drones) >= drones for k in seeds]
-    out = []
+    done: dict[int, dict] = {}
+    failures = []
     with ProcessPoolExecutor(max_workers=jobs) as pool:
-        for done, res in enumerate(pool.map(_one, grid), 1):
-            out.append(res)
+        futures = {pool.submit(_one, job): i for i, job in enumerate(grid)}
+        for count, future in enumerate(as_completed(futures), 1):
+            i = futures[future]
+            try:
+                done[i] = future.result()
+            except Exception as exc:  # noqa: BLE001 - any failure of one run is reported
+                scene, mode, seed, flying = grid[i]
+                failures.append(f"{row_label(mode, flying)} {scene} seed {seed}: "
+                                f"{type(exc).__name__}: {exc}")
+            if on_result:
+                on_result([done[k] for k in sorted(done)])
             if progress:
-                progress(done, len(grid))
-    return out
+                progress(count, len(grid))
+    return [done[k] for k in sorted(done)], failures
 
 
 def summarize(results: list[dict]) -> dict:
@@ -86,15 +100,29 @@ def markdown(summary: dict) -> str:
 
 
 def main_report(seeds: int, jobs: int, json_path: str | None, scenes=SEQUENCES,
-                drones: int = 0) -> str:
+                drones: int = 0) -> tuple[str, bool]:
+    """The results table (and the failed runs, if any) and whether every run succeeded."""
     from .cli import Progress
-    results = run_grid(scenes, MODES, range(seeds), jobs, Progress("report", unit="runs"),
-                       drones)
-    if json_path:
-        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_path).write_text(json.dumps(results, indent=1))
-    return markdown(summarize(results))
+
+    def save(results: list[dict]) -> None:
+        # rewritten after every run, via a temporary file, so an interrupted report keeps
+        # what it has finished and the file is never half written
+        path = Path(json_path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".part")
+        tmp.write_text(json.dumps(results, indent=1))
+        tmp.replace(path)
+
+    results, failures = run_grid(scenes, MODES, range(seeds), jobs,
+                                 Progress("report", unit="runs"), drones,
+                                 save if json_path else None)
+    table = markdown(summarize(results))
+    if failures:
+        table += "\n\nfailed runs (not in the means):\n" + "\n".join(failures)
+    return table, not failures
 
 
 if __name__ == "__main__":
-    print(main_report(int(sys.argv[1]) if len(sys.argv) > 1 else 5, 2, None))
+    text, ok = main_report(int(sys.argv[1]) if len(sys.argv) > 1 else 5, 2, None)
+    print(text)
+    sys.exit(0 if ok else 1)

@@ -13,7 +13,10 @@ unit appearance feature, following the :class:`~sim_bridge.site.SensorModel` num
 * appearance features mix a component common to everybody, an identity vector, a
   viewpoint-dependent vector and per-detection noise, weighted so that two views of one
   person have mean cosine ``appearance_same`` and two people ``appearance_other``; an
-  occluded person's feature is contaminated by its occluder's.
+  occluded person's feature is contaminated by its occluder's;
+* each detection of a real person carries the simulated logo classifier's output
+  (:mod:`sim_bridge.classifier`), drawn from the camera's own classifier stream so that
+  the detection noise is what it was before the classifier existed.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import numpy as np
 
 from camera_agent.geometry import PinholeCamera
 
+from .classifier import ClassifierParams, class_probabilities, facing_cosine, logo_pixels
 from .site import SensorModel
 from .walkers import GroundTruth
 
@@ -49,6 +53,8 @@ class SensorFrame:
     depth: np.ndarray      # (n,) float64 metres, noisy foot-point depth
     features: np.ndarray   # (n, D) float32 unit vectors
     truth_ids: np.ndarray  # (n,) int64 person id, -1 for false positives; diagnostics only
+    class_probs: np.ndarray     # (n, G) float64 logo classifier output, uniform if unobserved
+    class_observed: np.ndarray  # (n,) bool the classifier saw the logo (false positives: no)
 
 
 def _unit_rows(x: np.ndarray) -> np.ndarray:
@@ -204,14 +210,21 @@ class CameraSensor:
     """One camera's detector: turns ground truth into a :class:`SensorFrame`.
 
     ``rng`` is this camera's own stream, so cameras do not perturb each other's noise;
-    ``height_range`` is the pedestrians' height range used for false positives.
+    ``height_range`` is the pedestrians' height range used for false positives;
+    ``classifier`` the logo classifier's constants.  The classifier's noise comes from a
+    child of ``rng`` (``rng.spawn``, which leaves ``rng``'s own draws untouched): it is
+    this camera's own like the detection noise, and the detections are the same whatever
+    the classifier draws.
     """
 
     def __init__(self, camera_id: str, camera: PinholeCamera, model: SensorModel,
                  appearance: AppearanceModel, rng: np.random.Generator,
-                 height_range: tuple[float, float] = (1.6, 1.95)):
+                 height_range: tuple[float, float] = (1.6, 1.95),
+                 classifier: ClassifierParams = ClassifierParams()):
         self.camera_id, self.camera, self.model = camera_id, camera, model
         self.appearance, self.rng, self.height_range = appearance, rng, height_range
+        self.classifier = classifier
+        self.classifier_rng = rng.spawn(1)[0]
 
     def _noisy(self, cam: PinholeCamera, boxes: np.ndarray, depth: np.ndarray,
                ranges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -249,6 +262,17 @@ class CameraSensor:
         pick = np.flatnonzero(ok)[:k]
         return boxes[pick], depth[pick], ranges[pick]
 
+    def _classify(self, cam: PinholeCamera, truth: GroundTruth, hit: np.ndarray,
+                  depth: np.ndarray, visible: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The logo classifier's output for the detected people ``hit``, from their true
+        depth (the logo's image size depends on where the person is, not on the depth
+        estimate), visible fraction and facing."""
+        facing = facing_cosine(truth.positions[hit, :2], truth.headings[hit],
+                               cam.position[:2])
+        return class_probabilities(truth.classes[hit],
+                                   logo_pixels(cam.focal, depth[hit], self.classifier),
+                                   visible[hit], facing, self.classifier_rng, self.classifier)
+
     def observe(self, truth: GroundTruth, camera: PinholeCamera | None = None) -> SensorFrame:
         """Detections of this frame; ``camera`` overrides the pose (mobile cameras)."""
         cam = camera if camera is not None else self.camera
@@ -283,6 +307,8 @@ class CameraSensor:
         fp_boxes, fp_depth, fp_ranges = self._false_positives(cam, rng.poisson(m.false_positive_rate))
         fp_boxes, fp_depth = self._noisy(cam, fp_boxes, fp_depth, fp_ranges)
         fp_feats = self.appearance.unknown(len(fp_boxes), rng)
+        probs, observed = self._classify(cam, truth, hit, depth, visible)
+        g = self.classifier.classes
 
         order = rng.permutation(len(hit) + len(fp_boxes))  # detectors report in no order
         return SensorFrame(
@@ -291,4 +317,6 @@ class CameraSensor:
             depth=np.concatenate([det_depth, fp_depth])[order],
             features=np.concatenate([feats, fp_feats]).astype(np.float32)[order],
             truth_ids=np.concatenate([truth.ids[hit], np.full(len(fp_boxes), -1)]
-                                     ).astype(np.int64)[order])
+                                     ).astype(np.int64)[order],
+            class_probs=np.concatenate([probs, np.full((len(fp_boxes), g), 1.0 / g)])[order],
+            class_observed=np.concatenate([observed, np.zeros(len(fp_boxes), bool)])[order])

@@ -30,6 +30,8 @@ from camera_agent.graph import communication_graph
 from camera_agent.measurement import SensorNoise
 from camera_agent.tracks import TrackerConfig, global_id_base
 
+from .classifier import ClassifierParams
+
 SCENES_DIR = Path(__file__).with_name("scenes")
 BASE_SITES = ("street", "font")
 SEQUENCES = ("street-sparse", "street-medium", "street-busy", "street-crowd",
@@ -259,6 +261,36 @@ class FlightModel(_Strict):
         return self
 
 
+class ClassifierModel(_Strict):
+    """The simulated logo classifier of the active-perception work (issue 7), used by
+    :mod:`sim_bridge.classifier` through :meth:`Site.classifier_params`.
+
+    Every built-in site uses the defaults; a site's ``[classifier]`` table may override
+    any of them.  The number of classes is not repeated here: it is
+    ``pedestrians.classes``, the logos people are drawn with, which must be even since
+    the classes come in look-alike pairs.
+    """
+
+    logo_width_m: PositiveFloat = Field(
+        0.3, description="width of the logo on a person's front, m (its projected width "
+                         "is logo_width_m * focal / depth pixels)")
+    px_min: NonNegativeFloat = Field(
+        16.0, description="a logo narrower than this many pixels tells the classifier nothing")
+    px_full: PositiveFloat = Field(
+        40.0, description="a logo at least this many pixels wide is fully resolved")
+    sharpness: PositiveFloat = Field(
+        4.0, description="logit scale of a fully resolved, fully visible, head-on view")
+    noise: NonNegativeFloat = Field(
+        0.35, description="std of the per-class Gaussian noise on the evidence, before "
+                          "the sharpness scaling")
+
+    @model_validator(mode="after")
+    def _ramp_ordered(self) -> "ClassifierModel":
+        if not self.px_min < self.px_full:
+            raise ValueError("need px_min < px_full")
+        return self
+
+
 def _inside_rects(points: np.ndarray, rects: np.ndarray, tol: float = 1e-9) -> np.ndarray:
     """Whether each point (..., 2) lies in the union of rectangles (k, 4) x0,y0,x1,y1."""
     p = np.asarray(points, dtype=float)[..., None, :]
@@ -292,6 +324,8 @@ class Site(_Strict):
     # Validated even when the table is absent, so a drone placed outside the default
     # geofence is reported instead of surfacing later as a vehicle that cannot fly.
     flight: FlightModel = Field(default_factory=FlightModel, validate_default=True)
+    # Validated even when absent, so odd pedestrians.classes is reported at load time.
+    classifier: ClassifierModel = Field(default_factory=ClassifierModel, validate_default=True)
 
     _source: Path | None = PrivateAttr(None)
 
@@ -407,6 +441,15 @@ class Site(_Strict):
                                  f"geofence (the bounds grown by fence_margin_m = {m:g} m)")
         return flight
 
+    @field_validator("classifier")
+    @classmethod
+    def _classes_in_pairs(cls, classifier, info: ValidationInfo):
+        pedestrians = info.data.get("pedestrians")
+        if pedestrians is not None and pedestrians.classes % 2:
+            raise ValueError(f"the classifier's classes come in look-alike pairs: "
+                             f"pedestrians.classes must be even, got {pedestrians.classes}")
+        return classifier
+
     @field_validator("tracker")
     @classmethod
     def _tracker_fields(cls, values):
@@ -422,6 +465,12 @@ class Site(_Strict):
         """What a camera agent knows of its sensor's noise (for its measurement R)."""
         m = self.sensor
         return SensorNoise(m.box_noise_frac, m.depth_noise_rel, m.depth_noise_abs)
+
+    def classifier_params(self) -> ClassifierParams:
+        """The simulated classifier's constants: the [classifier] table and the number
+        of logo classes people are drawn with."""
+        return ClassifierParams(classes=self.pedestrians.classes,
+                                **self.classifier.model_dump())
 
     def tracker_config(self) -> TrackerConfig:
         """The tracker parameters: defaults with this site's [tracker] overrides."""

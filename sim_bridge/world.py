@@ -40,9 +40,10 @@ class World:
         self.appearance = AppearanceModel(site.sensor, appearance_seq)
         self.cameras: dict[str, PinholeCamera] = site.camera_models()
         heights = (site.pedestrians.height_min, site.pedestrians.height_max)
+        classifier = site.classifier_params()
         self.sensors = {
             cid: CameraSensor(cid, cam, site.sensor, self.appearance,
-                              self.sensor_rng(sensors_seq, cid), heights)
+                              self.sensor_rng(sensors_seq, cid), heights, classifier)
             for cid, cam in self.cameras.items()}
         specs = {d.id: d for d in site.drones}
         unknown = sorted(set(drones) - set(specs))
@@ -52,7 +53,7 @@ class World:
         self.drones = {d: specs[d] for d in drones}
         self.drone_sensors = {
             d: CameraSensor(d, spec.model(), site.sensor, self.appearance,
-                            self.sensor_rng(sensors_seq, d), heights)
+                            self.sensor_rng(sensors_seq, d), heights, classifier)
             for d, spec in self.drones.items()}
         self.frame = 0
 

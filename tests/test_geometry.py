@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from camera_agent.geometry import PinholeCamera, rotation_from_yaw_pitch
+from camera_agent.manager import CameraTracker
 from camera_agent.measurement import SensorNoise, boxes_isolated, cylinder_measurements
 
 
@@ -77,6 +78,24 @@ def test_measurement_covariance_grows_with_range():
     assert meas.R[1, 0, 0] > 5 * meas.R[0, 0, 0]
     assert meas.R[1, 1, 1] == pytest.approx(meas.R[0, 1, 1])
     assert meas.R[1, 0, 0] > 10 * meas.R[1, 1, 1]
+
+
+def test_a_box_clipped_to_a_sliver_is_dropped_not_fatal():
+    cam = level_camera(position=(0.0, 0.0, 4.0))
+    boxes, depth = cam.cylinder_boxes(np.array([[10.0, 0.0, 0.0], [12.0, 2.0, 0.0]]),
+                                      np.full(2, 0.6), np.full(2, 1.8))
+    boxes[1, 1] = boxes[1, 3]  # a person at the image border, clipped to zero height
+    feats = np.eye(2, 4, dtype=np.float32)
+    meas = cylinder_measurements(cam, boxes, depth, feats, SensorNoise())
+    assert len(meas) == 1 and np.linalg.matrix_rank(meas.R[0]) == 5
+    np.testing.assert_array_equal(meas.boxes, boxes[:1])
+    np.testing.assert_array_equal(meas.features, feats[:1])
+    # a tracker fed such a frame goes on (it used to be born with a singular covariance)
+    tr = CameraTracker("a", feature_dim=4)
+    for k in range(3):
+        tr.observe(k, 0.25 * k, cam, boxes, depth, feats)
+        tr.fuse([])
+    assert len(tr.estimates().ids) == 1
 
 
 def test_isolated_boxes():

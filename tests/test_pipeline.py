@@ -76,3 +76,20 @@ def test_report_rows_average_seeds_and_keep_drone_runs_apart():
     assert summary[("street-busy", "collaborative + 2 drones")][0] == 96.0
     rows = [line.split(" | ")[1] for line in markdown(summary).splitlines()[2:]]
     assert rows == ["collaborative", "single-view", "collaborative + 2 drones"]
+
+
+def test_a_failing_report_run_is_listed_and_the_others_kept(monkeypatch, tmp_path):
+    from services import report
+
+    def fake_run(site, mode, seed, drones=0):
+        if seed == 1:
+            raise np.linalg.LinAlgError("Singular matrix")
+        return run_scene(site, mode, seed, frames=3, drones=drones)
+
+    monkeypatch.setattr(report, "run_scene", fake_run)
+    seen = []
+    results, failures = report.run_grid(["street-sparse"], ["collaborative"], range(3), jobs=1,
+                                        on_result=lambda r: seen.append(len(r)))
+    assert [r["seed"] for r in results] == [0, 2]
+    assert failures == ["collaborative street-sparse seed 1: LinAlgError: Singular matrix"]
+    assert seen[-1] == 2
