@@ -20,6 +20,11 @@ from dataclasses import dataclass
 import numpy as np
 
 
+def focal_from_fov(width: int, hfov_deg: float) -> float:
+    """Focal length in pixels of an image ``width`` pixels wide seeing ``hfov_deg``."""
+    return float((width / 2.0) / np.tan(np.radians(hfov_deg) / 2.0))
+
+
 def rotation_from_yaw_pitch(yaw: float, pitch: float) -> np.ndarray:
     """Camera-to-world rotation for a camera whose optical axis has heading ``yaw``
     (radians, counter-clockwise from world +x) and is tilted ``pitch`` radians below
@@ -46,8 +51,7 @@ class PinholeCamera:
     @classmethod
     def from_fov(cls, width: int, height: int, hfov_deg: float, position, yaw_deg: float,
                  pitch_deg: float) -> "PinholeCamera":
-        focal = (width / 2.0) / np.tan(np.radians(hfov_deg) / 2.0)
-        return cls(focal=float(focal), cx=width / 2.0, cy=height / 2.0, width=int(width),
+        return cls(focal=focal_from_fov(width, hfov_deg), cx=width / 2.0, cy=height / 2.0, width=int(width),
                    height=int(height),
                    rotation=rotation_from_yaw_pitch(np.radians(yaw_deg), np.radians(pitch_deg)),
                    position=np.asarray(position, dtype=float))

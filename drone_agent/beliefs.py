@@ -17,6 +17,9 @@ from __future__ import annotations
 
 import numpy as np
 
+#: NOTES: a person counts as classified when its belief's largest entry exceeds this.
+CLASSIFIED_THRESHOLD = 0.95
+
 
 def _check_probabilities(probs: np.ndarray, name: str) -> np.ndarray:
     probs = np.asarray(probs, dtype=float)

@@ -44,6 +44,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from drone_agent.beliefs import CLASSIFIED_THRESHOLD
+
 #: o^p: x, y, cos and sin of the relative heading, vx, vy, is_drone.
 PHYSICAL_DIM = 7
 #: o^c: global information, local information, classified flag.
@@ -54,8 +56,6 @@ ACTION_DIM = 3
 POSITION_SCALE_M = 10.0
 #: Below this speed a tracker's velocity gives no usable heading.
 MIN_HEADING_SPEED_M_S = 0.2
-#: NOTES: a person counts as classified when its belief's largest entry exceeds this.
-CLASSIFIED_THRESHOLD = 0.95
 #: The policy's period tau_h (NOTES: 0.25 s).
 STEP_S = 0.25
 #: NOTES: at test time the action is read as a viewpoint 3 a_xy metres away.

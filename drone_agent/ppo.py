@@ -211,7 +211,7 @@ def adapt_kl_coeff(kl_coeff: float, kl: float, target: float) -> float:
     return kl_coeff
 
 
-def _paths(out: Path) -> tuple[Path, Path, Path]:
+def output_paths(out: Path) -> tuple[Path, Path, Path]:
     return (out.with_suffix(".csv"), out.with_suffix(".png"),
             out.with_name(out.stem + ".ckpt.pt"))
 
@@ -246,7 +246,7 @@ def train(steps: int, out: Path, progress: Callable[[IterationLog], None] | None
     the policy and writes its state_dict to ``out``."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    csv_path, png_path, ckpt_path = _paths(out)
+    csv_path, png_path, ckpt_path = output_paths(out)
     torch.manual_seed(seed)
     policy = ViewpointPolicy(config.width, config.heads)
     optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr)

@@ -43,9 +43,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drone_agent.beliefs import conflate
+from camera_agent.geometry import focal_from_fov
+from drone_agent.beliefs import CLASSIFIED_THRESHOLD, conflate
 from drone_agent.policy import (
-    CLASSIFIED_THRESHOLD,
     STEP_S,
     YAW_STEP_RAD,
     EncodedObservation,
@@ -94,7 +94,7 @@ class EnvConfig:
 
     @property
     def focal_px(self) -> float:
-        return (self.image_size[0] / 2.0) / math.tan(math.radians(self.hfov_deg) / 2.0)
+        return focal_from_fov(self.image_size[0], self.hfov_deg)
 
 
 @dataclass(frozen=True)
@@ -258,9 +258,8 @@ class TrainingEnv:
         c = self.config
         visible, depth = visible_fraction(self.drone_pose, self.person_xy[:, None],
                                           self.person_mask[:, None], c)
-        # Clipped: rounding can put a cosine a hair outside [-1, 1].
-        facing = np.clip(facing_cosine(self.person_xy[:, None], self.person_heading[:, None],
-                                       self.drone_pose[..., None, :2]), -1.0, 1.0)
+        facing = facing_cosine(self.person_xy[:, None], self.person_heading[:, None],
+                               self.drone_pose[..., None, :2])
         logo_px = logo_pixels(c.focal_px, np.where(depth > 0, depth, 0.0), c.classifier)
         return class_probabilities(self.person_class[:, None], logo_px, visible, facing,
                                    self.rng, c.classifier)

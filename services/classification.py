@@ -18,23 +18,18 @@ that P <= TC always.
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
+
+from camera_agent.association import FORBIDDEN, assign, euclidean_xy
+from drone_agent.beliefs import CLASSIFIED_THRESHOLD
 
 
 def match_trackers(tracker_xy: np.ndarray, truth_xy: np.ndarray, gate_m: float
                    ) -> tuple[np.ndarray, np.ndarray]:
     """One-to-one matches (tracker indices, truth indices) of least total ground-plane
-    distance among pairs at most ``gate_m`` apart.
-
-    Pairs beyond the gate cost more than any set of gated pairs could, so the assignment
-    first makes as many gated matches as possible, then the closest; they are dropped.
-    """
-    distance = np.linalg.norm(tracker_xy[:, None, :] - truth_xy[None, :, :], axis=-1)
-    gated = distance <= gate_m
-    beyond = gate_m * (min(distance.shape) + 1)
-    rows, cols = linear_sum_assignment(np.where(gated, distance, beyond))
-    keep = gated[rows, cols]
-    return rows[keep], cols[keep]
+    distance among pairs at most ``gate_m`` apart (the tracker's Hungarian assignment,
+    pairs beyond the gate forbidden)."""
+    distance = euclidean_xy(tracker_xy, truth_xy)
+    return assign(np.where(distance <= gate_m, distance, FORBIDDEN))
 
 
 def _check_xy(xy: np.ndarray, name: str) -> np.ndarray:
@@ -47,7 +42,7 @@ def _check_xy(xy: np.ndarray, name: str) -> np.ndarray:
 
 
 def classification_scores(tracker_xy: np.ndarray, beliefs: np.ndarray, truth_xy: np.ndarray,
-                          truth_classes: np.ndarray, threshold: float = 0.95,
+                          truth_classes: np.ndarray, threshold: float = CLASSIFIED_THRESHOLD,
                           gate_m: float = 1.0) -> dict:
     """TC and P (percent) of one frame, with the counts behind them.
 

@@ -192,7 +192,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_train_policy(args: argparse.Namespace) -> int:
-    from drone_agent.ppo import train
+    from drone_agent.ppo import output_paths, train
     bar = Progress("train-policy", unit="steps")
     last: list = []
 
@@ -204,8 +204,8 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
         train(args.steps, Path(args.out), progress, resume=not args.fresh, seed=args.seed)
     except KeyboardInterrupt:
         # the checkpoint of the last finished iteration is on disk: run again to resume
-        ckpt = Path(args.out).with_name(Path(args.out).stem + ".ckpt.pt")
-        print(f"\ninterrupted; the same command resumes from {ckpt}", file=sys.stderr)
+        checkpoint = output_paths(Path(args.out))[2]
+        print(f"\ninterrupted; the same command resumes from {checkpoint}", file=sys.stderr)
         return 130
     if last:
         log = last[0]

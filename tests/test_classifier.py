@@ -1,8 +1,6 @@
 """The simulated logo classifier: geometry of a view, what a good, a far and an oblique
 view tell, broadcasting, its site settings and its outputs in the sensor frames."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -10,9 +8,10 @@ from camera_agent.geometry import PinholeCamera
 from sim_bridge.classifier import (ClassifierParams, class_probabilities, facing_cosine,
                                    logo_pixels, lookalike_of, resolution, softmax)
 from sim_bridge.sensor import AppearanceModel, CameraSensor
-from sim_bridge.site import SensorModel, SiteError, load_site
+from sim_bridge.site import SensorModel, load_site
 from sim_bridge.walkers import GroundTruth
 from sim_bridge.world import World
+from site_files import assert_site_error, street_variant
 
 PARAMS = ClassifierParams()
 DRAWS = 2000
@@ -146,15 +145,9 @@ def test_bad_input_names_what_is_wrong(kwargs, message):
         class_probabilities(rng=np.random.default_rng(0), params=PARAMS, **args)
 
 
-def site_file(tmp_path: Path, text: str) -> Path:
-    path = tmp_path / "classifier.toml"
-    path.write_text('base = "street"\n' + text)
-    return path
-
-
 def test_site_defaults_and_override(tmp_path):
     assert load_site("street").classifier_params() == ClassifierParams()
-    site = load_site(site_file(tmp_path, "[classifier]\npx_full = 60.0\nnoise = 0.0\n"
+    site = load_site(street_variant(tmp_path, "[classifier]\npx_full = 60.0\nnoise = 0.0\n"
                                          "[pedestrians]\ncount = 2\nclasses = 4\n"))
     assert site.classifier_params() == ClassifierParams(classes=4, px_full=60.0, noise=0.0)
 
@@ -168,12 +161,7 @@ def test_site_defaults_and_override(tmp_path):
      "pedestrians.classes must be even, got 5"),
 ])
 def test_site_errors_name_file_key_and_reason(tmp_path, body, key, reason):
-    path = site_file(tmp_path, body)
-    with pytest.raises(SiteError) as info:
-        load_site(path)
-    message = str(info.value)
-    assert message.startswith(f"{path}: {key}: ")
-    assert reason in message
+    assert_site_error(street_variant(tmp_path, body), key, reason)
 
 
 def test_sensor_frames_carry_the_classifier_output():

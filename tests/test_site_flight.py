@@ -5,12 +5,11 @@ from pathlib import Path
 import pytest
 
 from sim_bridge.site import FlightModel, GeoOrigin, SiteError, builtin_sites, load_site
+from site_files import assert_site_error, street_variant
 
 
 def write(tmp_path: Path, text: str) -> Path:
-    path = tmp_path / "flight.toml"
-    path.write_text('base = "street"\n' + text)
-    return path
+    return street_variant(tmp_path, text, "flight.toml")
 
 
 def test_builtin_sites_fly_with_the_defaults():
@@ -57,9 +56,4 @@ def test_a_wider_fence_admits_a_drone_further_out(tmp_path):
      "drone 0 ('d9') start [-20.0, 5.0, 10.0] is outside the geofence"),
 ])
 def test_flight_errors_name_file_key_and_reason(tmp_path, body, key, reason):
-    path = write(tmp_path, body)
-    with pytest.raises(SiteError) as info:
-        load_site(path)
-    message = str(info.value)
-    assert message.startswith(f"{path}: {key}: ")
-    assert reason in message
+    assert_site_error(street_variant(tmp_path, body, "flight.toml"), key, reason)
