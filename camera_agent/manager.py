@@ -100,6 +100,10 @@ class CameraTracker:
         self.timings = Timings()
         self._own = Contributions.empty()
         self._heard: dict[str, int] = {}  # neighbour -> the last frame it was heard
+        #: Local id of the tracker each of the last frame's detections went to (matched
+        #: or born from it), -1 for none (a sliver box): what ties a per-detection
+        #: output, such as the logo classifier's, to a tracker.
+        self.detection_trackers = np.zeros(0, dtype=np.int64)
 
     @property
     def config(self) -> TrackerConfig:
@@ -112,10 +116,23 @@ class CameraTracker:
         self.tracks.predict(frame, time)
         timer.lap("filter", len(self.tracks))
         meas = cylinder_measurements(camera, boxes, depth, features, self.noise)
-        self._own, unmatched = self.tracks.associate(meas)
+        self._own, taken, unmatched = self.tracks.associate(meas)
         timer.lap("association", len(self.tracks))
-        self.tracks.birth_from(meas, unmatched)
+        born = self.tracks.birth_from(meas, unmatched)
+        owners = np.full(len(np.asarray(boxes).reshape(-1, 4)), -1, dtype=np.int64)
+        owners[meas.detections[taken]] = self.tracks.ids[self._own.owners]
+        owners[meas.detections[unmatched]] = self.tracks.ids[born]
+        self.detection_trackers = owners
         timer.lap("manager", len(self.tracks))
+
+    def consensus_ids(self, local_ids: np.ndarray) -> np.ndarray:
+        """The consensus id each local tracker id holds now (the manager may have given
+        it a neighbour's since it was observed), -1 for trackers no longer here."""
+        local_ids = np.asarray(local_ids, dtype=np.int64)
+        if len(self.tracks) == 0:
+            return np.full(len(local_ids), -1, dtype=np.int64)
+        same = local_ids[:, None] == self.tracks.ids[None, :]
+        return np.where(same.any(axis=1), self.tracks.global_ids[same.argmax(axis=1)], -1)
 
     def outgoing(self) -> TrackerMessage:
         """The message for the neighbours: confirmed trackers' predictions, this camera's
@@ -382,7 +399,7 @@ class CentralTracker:
         contributions = Contributions.empty()
         for camera, boxes, depth, features in observations:
             meas = cylinder_measurements(camera, boxes, depth, features, self.noise)
-            own, unmatched = t.associate(meas)
+            own, _, unmatched = t.associate(meas)
             contributions = contributions.concat(own)
             t.birth_from(meas, unmatched)
         timer.lap("association", len(t))

@@ -39,6 +39,7 @@ class Measurements:
     boxes: np.ndarray    # (n, 4) the detections they came from
     features: np.ndarray  # (n, D)
     isolated: np.ndarray  # (n,) bool: box overlaps no other detection (clean appearance)
+    detections: np.ndarray  # (n,) row of each in the frame's detections (slivers dropped)
 
     def __len__(self) -> int:
         return len(self.z)
@@ -63,6 +64,7 @@ def cylinder_measurements(camera: PinholeCamera, boxes: np.ndarray, depth: np.nd
     depth = np.asarray(depth, dtype=float).reshape(-1)
     features = np.asarray(features, dtype=np.float32)
     usable = ((boxes[:, 2] - boxes[:, 0]) >= MIN_BOX_PX) & ((boxes[:, 3] - boxes[:, 1]) >= MIN_BOX_PX)
+    detections = np.flatnonzero(usable)
     if not usable.all():
         boxes, depth, features = boxes[usable], depth[usable], features[usable]
     n = len(boxes)
@@ -86,7 +88,7 @@ def cylinder_measurements(camera: PinholeCamera, boxes: np.ndarray, depth: np.nd
     R[:, 3, 3] = cyl[:, 3] ** 2 * size_rel_var + 1e-4
     R[:, 4, 4] = cyl[:, 4] ** 2 * size_rel_var + 1e-4
     return Measurements(z=cyl, R=R, boxes=boxes, features=features,
-                        isolated=boxes_isolated(boxes))
+                        isolated=boxes_isolated(boxes), detections=detections)
 
 
 def boxes_isolated(boxes: np.ndarray) -> np.ndarray:

@@ -208,19 +208,20 @@ class TrackSet:
         P[:, 5, 5] = P[:, 6, 6] = self.config.init_velocity_std ** 2
         return P
 
-    def associate(self, meas: Measurements) -> tuple[Contributions, np.ndarray]:
+    def associate(self, meas: Measurements) -> tuple[Contributions, np.ndarray, np.ndarray]:
         """Local data association (sec. 4.2) of one camera frame with the trackers.
 
         Confirmed trackers are matched first, tentative ones to what is left (as in the
         predecessor code), each stage by eq. (6)-(9) and the Hungarian algorithm.
-        Returns the information-form contributions of the matched measurements and the
-        indices of unmatched measurements.  Matched trackers' hits, galleries and
-        last-association memory are updated here.
+        Returns the information-form contributions of the matched measurements (their
+        ``owners`` the trackers), the measurement each of them took, and the indices of
+        unmatched measurements.  Matched trackers' hits, galleries and last-association
+        memory are updated here.
         """
         cfg = self.config
         m = len(meas)
         if m == 0 or len(self) == 0:
-            return Contributions.empty(), np.arange(m)
+            return Contributions.empty(), np.zeros(0, dtype=np.int64), np.arange(m)
         d_m = lda.mahalanobis_xy(self.x[:, POSITION], self.P[:, POSITION, POSITION],
                                  meas.z[:, :2], meas.R[:, :2, :2])
         # A tracker that only follows its neighbours by consensus (eq. 5 moves x̄ but
@@ -262,7 +263,7 @@ class TrackSet:
         rows, cols = np.concatenate(rows_all), np.concatenate(cols_all)
         contrib = self._contributions(rows, cols, meas)
         self._remember(rows, cols, meas)
-        return contrib, np.flatnonzero(free)
+        return contrib, cols, np.flatnonzero(free)
 
     def _contributions(self, rows: np.ndarray, cols: np.ndarray, meas: Measurements
                        ) -> Contributions:

@@ -138,6 +138,7 @@ class BeliefTable:
             raise ValueError(f"freeze_at must lie in (1/classes, 1], got {freeze_at}")
         self.drone_id, self.classes, self.freeze_at = drone_id, classes, freeze_at
         self._evidence: dict[str, _EvidenceRows] = {drone_id: _EvidenceRows(classes)}
+        self._latest = _EvidenceRows(classes)  # this drone's latest output per id
 
     def _check_rows(self, ids: np.ndarray, rows: np.ndarray, name: str) -> np.ndarray:
         rows = np.asarray(rows, dtype=float)
@@ -161,6 +162,10 @@ class BeliefTable:
             raise ValueError(f"observed must have shape {ids.shape}, got {observed.shape}")
         if not np.all(np.isfinite(probs[observed]) & (probs[observed] > 0)):
             raise ValueError("observed probs must be finite and > 0")
+        # the latest output per id (the last of several in this call), frozen or not
+        seen = np.flatnonzero(observed)[::-1]
+        latest_ids, first = np.unique(ids[seen], return_index=True)
+        self._latest.put(latest_ids, normalised_log(np.log(probs[seen[first]])))
         if self.freeze_at is not None:
             observed = observed & (self.belief(ids).max(axis=1) < self.freeze_at)
         ids, log_probs = ids[observed], np.log(probs[observed])
@@ -201,6 +206,11 @@ class BeliefTable:
         ids = _check_ids(ids)
         return belief_from_log(
             np.sum([self._evidence[d].rows(ids) for d in sorted(self._evidence)], axis=0))
+
+    def latest_observation(self, ids: np.ndarray) -> np.ndarray:
+        """This drone's latest classifier output (n, G) for each id, uniform if it has
+        none (the policy's "last measurement" input, section 5.2)."""
+        return belief_from_log(self._latest.rows(_check_ids(ids)))
 
     def local_belief(self, ids: np.ndarray) -> np.ndarray:
         """Beliefs (n, G) from this drone's own observations only."""

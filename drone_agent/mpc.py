@@ -43,9 +43,16 @@ solver reached every goal (worst final error 0.035 m) and no plan left the fence
     ipopt                 4.33 / 5.29 /  9.5, 0               4.93 / 6.52 / 12.9, 0
 
 Median ratios 1 : 1.4 : 3.9 (run to run the figures move by about 10 %).  sqpmethod +
-qrqp, the default, has the lowest median and never failed; its tail is the longest (a
-few solves in a thousand over 10 ms, when qrqp needs many active-set changes); fatrop's
-p95 is as good but it failed 5 of 12569 steps.  The benchmark vehicle overshot the fence
+qrqp has the lowest median and never failed here; its tail is the longest (a few solves
+in a thousand over 10 ms, when qrqp needs many active-set changes); fatrop's p95 is as
+good but it failed 5 of 12569 steps.  (c) The greedy viewpoint policy's flight (issue 7:
+a new viewpoint 3 m in front of a walking person every 0.25 s, often 1-3 m from a drone
+still moving at 2-3 m/s; `ommatidia run street-busy --drones 2 --seed 1 --frames 60`,
+434 solves, alone on the machine): sqpmethod + qrqp cycled through active sets and hit
+max_iter on 5 solves, 26-38 s each (capping qrqp at 50 or 200 iterations still left 5
+failed solves and a 21 ms p95); fatrop solved all, median 6.1 / p95 10.3 ms; ipopt
+15 / 28 ms with another run beside it.  A drone cannot wait seconds for a setpoint,
+so fatrop is the default.  The benchmark vehicle overshot the fence
 by at most 0.1 mm (it reaches the commanded velocity sooner than the plan).  What did not
 work, measured on earlier variants of this problem:
 
@@ -121,7 +128,7 @@ class MpcConfig:
     input_smoothing: float = 16.0          # eps of ||rho||, (m/s^2)^2
     goal_smoothing: float = 1.0            # eps of ||y_N - a_t||, m^2
     goal_distance_floor: float = 0.1       # m, floor of ||y_0 - a_t||
-    solver: str = "sqpmethod"              # one of SOLVERS
+    solver: str = "fatrop"                 # one of SOLVERS (see the module doc)
     max_iter: int = 100
 
     def __post_init__(self) -> None:

@@ -45,6 +45,7 @@ import numpy as np
 
 from camera_agent.geometry import focal_from_fov
 from drone_agent.beliefs import CLASSIFIED_THRESHOLD, conflate
+from drone_agent.greedy import GREEDY_STANDOFF_M, greedy_viewpoints
 from drone_agent.policy import (
     STEP_S,
     YAW_STEP_RAD,
@@ -52,7 +53,7 @@ from drone_agent.policy import (
     action_to_viewpoint,
     encode_observation,
     entropy_bits,
-    heading_from_velocity,
+    to_drone_frame,
 )
 from sim_bridge.classifier import ClassifierParams, class_probabilities, facing_cosine, logo_pixels
 
@@ -333,44 +334,17 @@ class TrainingEnv:
             person_mask=np.broadcast_to(self.person_mask[:, None], lead + (n,)))
 
 
-#: The greedy baseline stands this far in front of its person: the foot point is then in
-#: the lower part of the 45-degree camera's image from 10 m up, where the logo is largest.
-GREEDY_STANDOFF_M = 3.0
-
-
 def greedy_actions(env: TrainingEnv) -> np.ndarray:
-    """The greedy baseline's actions (E, D, 3): each drone in turn claims the nearest
-    unclassified person no earlier drone has claimed (or, when none is left, the nearest
-    unclassified one) and flies to its frontal viewpoint, GREEDY_STANDOFF_M in front of
-    where the person will be next step, yawing to face it.  It knows what the policy
-    knows: a standing person's heading is unknown, so it circles such a person instead
-    (a step along the circle of that radius), which shows the logo within one turn."""
+    """The greedy baseline's actions (E, D, 3) (:func:`drone_agent.greedy.greedy_viewpoints`
+    on what the policy knows: positions, velocities, beliefs), each viewpoint read back
+    as the action that reaches it, clipped to one step's reach."""
     c = env.config
-    unclassified = env.person_mask & ~env.classified()
-    heading, known = heading_from_velocity(env.person_velocity)
-    target_xy = env.person_xy + env.person_velocity * c.step_s
-    claimed = np.zeros_like(unclassified)
-    actions = np.zeros((env.num_envs, c.drones, 3))
-    rows = np.arange(env.num_envs)
-    orbit_step = c.move_m / GREEDY_STANDOFF_M
-    for d in range(c.drones):
-        pose = env.drone_pose[:, d]
-        distance = np.linalg.norm(target_xy - pose[:, None, :2], axis=-1)
-        free = unclassified & ~claimed
-        candidates = np.where(free.any(axis=-1, keepdims=True), free, unclassified)
-        pick = np.argmin(np.where(candidates, distance, np.inf), axis=-1)
-        claimed[rows, pick] |= candidates.any(axis=-1)
-        person = target_xy[rows, pick]
-        bearing = np.arctan2(pose[:, 1] - person[:, 1], pose[:, 0] - person[:, 0])
-        side = np.where(known[rows, pick], heading[rows, pick], bearing + orbit_step)
-        viewpoint = person + GREEDY_STANDOFF_M * np.stack([np.cos(side), np.sin(side)], -1)
-        offset = viewpoint - pose[:, :2]
-        c_yaw, s_yaw = np.cos(pose[:, 2]), np.sin(pose[:, 2])
-        local = np.stack([c_yaw * offset[:, 0] + s_yaw * offset[:, 1],
-                          -s_yaw * offset[:, 0] + c_yaw * offset[:, 1]], axis=-1)
-        look = np.arctan2(person[:, 1] - viewpoint[:, 1], person[:, 0] - viewpoint[:, 0])
-        turn = np.angle(np.exp(1j * (look - pose[:, 2])))
-        act = np.concatenate([local / c.move_m, (turn / YAW_STEP_RAD)[:, None]], axis=-1)
-        actions[:, d] = np.where(candidates.any(axis=-1, keepdims=True),
-                                 np.clip(act, -1.0, 1.0), 0.0)
-    return actions
+    viewpoints, found = greedy_viewpoints(
+        env.drone_pose, env.person_xy, env.person_velocity,
+        env.person_mask & ~env.classified(), lead_s=c.step_s,
+        orbit_step_rad=c.move_m / GREEDY_STANDOFF_M)
+    pose = env.drone_pose
+    local = to_drone_frame((viewpoints[..., :2] - pose[..., :2])[..., None, :], pose[..., 2])[..., 0, :]
+    turn = np.angle(np.exp(1j * (viewpoints[..., 2] - pose[..., 2])))
+    act = np.concatenate([local / c.move_m, (turn / YAW_STEP_RAD)[..., None]], axis=-1)
+    return np.where(found[..., None], np.clip(act, -1.0, 1.0), 0.0)

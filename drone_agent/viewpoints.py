@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from drone_agent.beliefs import CLASSIFIED_THRESHOLD
 from sim_bridge.site import Site
 
 #: Distance between neighbouring drones on the axis: well over any position error.
@@ -36,3 +37,77 @@ def centre_viewpoints(site: Site, drone_ids: list[str], spacing_m: float = DEFAU
         yaw = heading + (180.0 if offset < 0 else 0.0)
         out[drone] = np.array([xy[0], xy[1], height[drone], yaw])
     return out
+
+
+class PolicyError(ValueError):
+    """A viewpoint policy that cannot fly: an unknown name, missing or unreadable weights."""
+
+
+#: How a drone chooses where to look (issue 7): the centre-hover rule, the greedy
+#: baseline, or the learned policy of eq. (11)-(12).
+POLICIES = ("hover", "greedy", "learned")
+
+#: The greedy drone circles a standing person at the training environment's pace (NOTES:
+#: 2 m/s), so that one decision period's step round the circle is what it was trained
+#: and measured with.
+ORBIT_SPEED_M_S = 2.0
+
+
+class ViewpointChooser:
+    """One drone's viewpoint decisions every tau_h from what it knows: the drones' poses,
+    its tracker's estimates and the shared beliefs (section 5.2).  No I/O: the in-process
+    fleet and the drone agent on the mesh call the same :meth:`choose`.
+
+    ``policy``: one of :data:`POLICIES`; "learned" needs ``weights`` (a state_dict from
+    `ommatidia train-policy`).  Every drone of a team computes the greedy claims of all
+    drones, in drone-id order, from the same beliefs, and flies its own row."""
+
+    def __init__(self, site: Site, drone_id: str, team: list[str], policy: str = "greedy",
+                 weights=None):
+        if policy not in POLICIES:
+            raise PolicyError(f"policy must be one of {', '.join(POLICIES)}, got {policy!r}")
+        if drone_id not in team:
+            raise ValueError(f"{drone_id!r} is not one of the team {team}")
+        self.drone_id, self.team, self.policy = drone_id, sorted(team), policy
+        self.height = {d.id: d.start[2] for d in site.drones}[drone_id]
+        self.hover = centre_viewpoints(site, sorted(team))[drone_id]
+        self.network = None
+        if policy == "learned":
+            from .policy import load_policy
+            if weights is None:
+                raise PolicyError("the learned policy needs its weights file (written by "
+                                  "`ommatidia train-policy`)")
+            try:
+                self.network = load_policy(weights)
+            except FileNotFoundError:
+                raise PolicyError(f"policy weights {weights}: no such file") from None
+            except Exception as err:  # noqa: BLE001 - torch raises many kinds for a bad file
+                raise PolicyError(f"policy weights {weights}: not a viewpoint policy's "
+                                  f"state_dict ({type(err).__name__}: "
+                                  f"{str(err).splitlines()[0][:120]})") from None
+
+    def choose(self, poses: dict[str, np.ndarray], person_xy: np.ndarray,
+               person_velocity: np.ndarray, belief: np.ndarray, latest: np.ndarray
+               ) -> np.ndarray:
+        """The viewpoint (x, y, z, yaw_deg) to fly to.  ``poses``: every team drone's
+        (x, y, yaw in radians); the people (n, 2) with their global beliefs (n, G) and
+        this drone's latest classifier outputs (n, G)."""
+        if self.policy == "hover":
+            return self.hover.copy()
+        # the policy module loads torch (seconds): only a drone that decides needs it
+        from .greedy import GREEDY_STANDOFF_M, greedy_viewpoints
+        from .policy import STEP_S, encode_observation, recommend_viewpoint
+        me = self.team.index(self.drone_id)
+        all_poses = np.stack([np.asarray(poses[d], dtype=float) for d in self.team])
+        if self.policy == "greedy":
+            views, found = greedy_viewpoints(
+                all_poses, person_xy, person_velocity,
+                belief.max(axis=1) <= CLASSIFIED_THRESHOLD, lead_s=STEP_S,
+                orbit_step_rad=ORBIT_SPEED_M_S * STEP_S / GREEDY_STANDOFF_M)
+            view = views[me]
+        else:
+            others = np.delete(all_poses, me, axis=0)
+            obs = encode_observation(person_xy, person_velocity, belief, latest,
+                                     all_poses[me], other_drone_poses=others)
+            view = recommend_viewpoint(self.network, obs, all_poses[me])
+        return np.array([view[0], view[1], self.height, np.degrees(view[2])])

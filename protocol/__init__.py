@@ -7,18 +7,21 @@ Pure data and bytes: this package knows nothing of the transport (Zenoh) or of f
 from protocol.codec import as_json_bytes, decode, encode, tracker_count
 from protocol.fields import MAX_CAMERAS, SCHEMA_VERSION, ProtocolError
 from protocol.frames import (
+    BeliefMessage,
     ControlMessage,
     EstimatesMessage,
     PoseMessage,
     SensorMessage,
     TruthMessage,
     ViewpointMessage,
+    decode_belief,
     decode_control,
     decode_estimates,
     decode_pose,
     decode_sensor,
     decode_truth,
     decode_viewpoint,
+    encode_belief,
     encode_control,
     encode_estimates,
     encode_pose,
@@ -36,6 +39,7 @@ from protocol.wire import (
 )
 
 __all__ = [
+    "BeliefMessage",
     "MAX_CAMERAS",
     "MAX_MESSAGE_BYTES",
     "SCHEMA_VERSION",
@@ -51,6 +55,7 @@ __all__ = [
     "ViewpointMessage",
     "as_json_bytes",
     "decode",
+    "decode_belief",
     "decode_control",
     "decode_estimates",
     "decode_pose",
@@ -58,6 +63,7 @@ __all__ = [
     "decode_truth",
     "decode_viewpoint",
     "encode",
+    "encode_belief",
     "encode_control",
     "encode_estimates",
     "encode_pose",

@@ -202,6 +202,26 @@ class ViewpointMessage(WireModel):
     yaw_deg: Real
 
 
+class BeliefMessage(WireModel):
+    """One classifying camera's own class evidence (a drone -> the other drones, sec. 5.1).
+
+    Conflation (eq. 10) is associative and commutative, so a receiver that keeps each
+    sender's latest evidence and conflates them once gets the global belief without
+    counting anything twice (``drone_agent.beliefs.BeliefTable``).  The evidence is
+    the sender's normalised log probabilities in float64, the values the sender itself
+    conflates, so that every drone computes the same belief to the bit."""
+
+    sender: Name
+    frame: Count
+    ids: Annotated[np.ndarray, Array(np.int64, ("n",), unique="consensus ids")]
+    """(n,) int64: the consensus id of each tracked person the sender has evidence for."""
+    log_evidence: Annotated[np.ndarray, Array(np.float64, ("n", "G"))]
+    """(n, G) float64: the sender's own log evidence per person and class."""
+
+    def __len__(self) -> int:
+        return int(self.ids.shape[0])
+
+
 _SENSOR = Layout(
     SensorMessage,
     "sensor",
@@ -269,6 +289,15 @@ _VIEWPOINT = Layout(
     Blob("p", "position"),
     Scalar("y", "yaw_deg", float),
 )
+_BELIEF = Layout(
+    BeliefMessage,
+    "belief",
+    Scalar("s", "sender", str),
+    Scalar("f", "frame", int),
+    Blob("i", "ids"),
+    Dim("G", "G"),
+    Blob("e", "log_evidence"),
+)
 
 
 def encode_sensor(msg: SensorMessage) -> bytes:
@@ -331,3 +360,12 @@ def encode_viewpoint(msg: ViewpointMessage) -> bytes:
 def decode_viewpoint(data: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> ViewpointMessage:
     """Parse and validate a viewpoint message; raises ``ProtocolError`` and nothing else."""
     return _VIEWPOINT.decode(data, max_bytes)
+
+
+def encode_belief(msg: BeliefMessage) -> bytes:
+    return _BELIEF.pack(msg)
+
+
+def decode_belief(data: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> BeliefMessage:
+    """Parse and validate a belief message; raises ``ProtocolError`` and nothing else."""
+    return _BELIEF.decode(data, max_bytes)

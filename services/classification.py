@@ -95,3 +95,56 @@ def time_to_all_s(times: np.ndarray, all_correct: np.ndarray) -> float | None:
         raise ValueError("times must increase")
     done = np.flatnonzero(all_correct)
     return float(times[done[0]]) if len(done) else None
+
+
+class ClassificationAccumulator:
+    """TC, P and time to classify everybody over a run, for each classifying camera
+    (the drones; the static cameras in the static baseline).
+
+    Each camera is scored on the trackers it reports and the beliefs it holds for them.
+    TC and P are those of the run's last frame (what the system knows in the end), the
+    time is the first frame's at which everybody present was classified correctly.
+    The run's figures are the median over the cameras, the paper's rule for its static
+    baseline (sec. 6.3), applied to the drones too so that the two compare; a camera
+    that never classified everybody counts as infinitely slow in the median.
+    """
+
+    def __init__(self, cameras: list[str], gate_m: float = 1.0):
+        self.cameras, self.gate_m = list(cameras), gate_m
+        self.times: list[float] = []
+        self.all_correct: dict[str, list[bool]] = {c: [] for c in self.cameras}
+        self.last: dict[str, dict] = {}
+
+    def add(self, time: float, truth_xy: np.ndarray, truth_classes: np.ndarray,
+            views: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
+        """One frame: ``views`` maps each camera to its trackers' ground positions (n, 2)
+        and their beliefs (n, G)."""
+        self.times.append(float(time))
+        for c in self.cameras:
+            xy, beliefs = views[c]
+            scores = classification_scores(xy, beliefs, truth_xy, truth_classes,
+                                           gate_m=self.gate_m)
+            self.all_correct[c].append(scores["all_correct"])
+            self.last[c] = scores
+
+    def score(self) -> dict:
+        """``{"tc", "p", "time_to_all_s", "per_camera": {camera: the same}}``; TC and P
+        are None when no camera reported a tracker, the time None when the median
+        camera never classified everybody."""
+        per_camera = {}
+        for c in self.cameras:
+            last = self.last.get(c, {"tc": None, "p": None})
+            per_camera[c] = {"tc": last["tc"], "p": last["p"], "time_to_all_s": (
+                time_to_all_s(np.asarray(self.times), np.asarray(self.all_correct[c]))
+                if self.times else None)}
+
+        def median(key: str, missing: float | None) -> float | None:
+            values = [v[key] if v[key] is not None else missing for v in per_camera.values()]
+            values = [v for v in values if v is not None]
+            if not values:
+                return None
+            m = float(np.median(values))
+            return None if np.isinf(m) else m
+
+        return {"tc": median("tc", None), "p": median("p", None),
+                "time_to_all_s": median("time_to_all_s", np.inf), "per_camera": per_camera}

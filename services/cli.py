@@ -8,6 +8,8 @@ import sys
 import time
 from pathlib import Path
 
+from drone_agent.beliefs import CLASSIFIED_THRESHOLD
+from drone_agent.viewpoints import POLICIES, PolicyError
 from sim_bridge.site import SiteError, load_site
 
 from .mesh import MeshError
@@ -49,6 +51,14 @@ def metrics_table(rec: RunRecord) -> str:
     for name, s in rows:
         lines.append(f"{name:16s} {s['mota']:7.2f} {s['idf1']:7.2f} {s['motp']:7.2f} "
                      f"{s['fp']:6.0f} {s['fn']:6.0f} {s['idsw']:5.0f}")
+    c = rec.classification
+    if c:
+        percent = lambda v: "-" if v is None else f"{v:.1f} %"  # noqa: E731
+        when = ("not everybody" if c["time_to_all_s"] is None
+                else f"everybody by {c['time_to_all_s']:.1f} s")
+        who = "static baseline" if c["policy"] == "static" else f"{c['policy']} drones"
+        lines.append(f"classification ({who}): TC {percent(c['tc'])}, "
+                     f"P {percent(c['p'])}, {when}")
     t = rec.timing_ms
     lines.append(f"time: {t['total'] / 1e3:.1f} s total, camera cycle {t['camera_cycle']:.2f} ms, "
                  f"{rec.message_bytes['bytes_per_tracker']:.0f} bytes per tracker per message")
@@ -99,8 +109,16 @@ def cmd_run(args: argparse.Namespace) -> int:
     _check_drones(site, args.drones)
     label = f"{site.name} {args.mode} seed {args.seed}" + (
         f" + {args.drones} drone(s)" if args.drones else "")
+    if args.static_baseline:
+        if args.drones:
+            raise SiteError("--static-baseline flies no drones: leave out --drones")
+        site.static_baseline()  # a clear error if the site has no baseline cameras
+        label += " static baseline"
     rec = run_scene(site, args.mode, args.seed, args.frames,
-                    progress=None if args.quiet else Progress(label), drones=args.drones)
+                    progress=None if args.quiet else Progress(label), drones=args.drones,
+                    policy=args.policy, weights=args.weights,
+                    freeze_at=CLASSIFIED_THRESHOLD if args.freeze_beliefs else None,
+                    static_baseline=args.static_baseline)
     return emit(rec, args, label)
 
 
@@ -220,7 +238,14 @@ def cmd_report(args: argparse.Namespace) -> int:
     scenes = args.scenes.split(",") if args.scenes else SEQUENCES
     for scene in scenes:
         load_site(scene)  # fail early, before hours of work, on a bad name
-    text, ok = main_report(args.seeds, args.jobs, args.json, scenes, args.drones)
+    policies = args.policy.split(",")
+    allowed = [p for p in POLICIES if p != "learned"]  # a report has no weights to give
+    bad = [p for p in policies if p not in allowed]
+    if bad:
+        raise PolicyError(f"--policy: {', '.join(bad)} cannot run in a report "
+                          f"(choose from {', '.join(allowed)})")
+    text, ok = main_report(args.seeds, args.jobs, args.json, scenes, args.drones, policies,
+                           args.static_baseline)
     print(text)
     return 0 if ok else 1
 
@@ -245,8 +270,19 @@ def build_parser() -> argparse.ArgumentParser:
                           " 'none' to skip)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.add_argument("--drones", type=_non_negative, default=0, metavar="N",
-                     help="fly the site's first N drones (in-process, hovering over the "
-                          "scene centre) as mobile cameras")
+                     help="fly the site's first N drones (in-process) as mobile cameras "
+                          "that classify the people's logos")
+    run.add_argument("--policy", choices=POLICIES, default="greedy",
+                     help="where the drones fly: hover over the scene centre, the greedy "
+                          "baseline (default) or the learned policy (with --weights)")
+    run.add_argument("--weights", metavar="PATH", default=None,
+                     help="the learned policy's weights (from `ommatidia train-policy`)")
+    run.add_argument("--freeze-beliefs", action="store_true",
+                     help="stop fusing a drone's observations of a person once its belief "
+                          "passes 0.95 (default: keep updating, eq. 10)")
+    run.add_argument("--static-baseline", action="store_true",
+                     help="the paper's static baseline (SC): the site's cameras and its "
+                          "baseline cameras in a ring, all classifying, no drones")
     run.set_defaults(func=cmd_run)
 
     def mesh_flags(p: argparse.ArgumentParser) -> None:
@@ -383,6 +419,11 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--drones", type=_integer_at_least(0), default=0, metavar="N",
                      help="also run collaborative with N drones flying, on the scenes "
                           "that have them")
+    rep.add_argument("--policy", default="greedy", metavar="P[,P...]",
+                     help="the drones' viewpoint rule(s) for the drone rows: hover, greedy "
+                          "(default greedy; one row per rule)")
+    rep.add_argument("--static-baseline", action="store_true",
+                     help="also run the static baseline (SC) on the scenes that define one")
     rep.set_defaults(func=cmd_report)
     return parser
 
@@ -419,6 +460,9 @@ def main(argv: list[str] | None = None) -> int:
     except MeshError as err:
         print(f"ommatidia: {err}", file=sys.stderr)
         return 1
+    except PolicyError as err:
+        print(f"ommatidia: {err}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("ommatidia: interrupted", file=sys.stderr)
         return 130

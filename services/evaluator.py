@@ -44,7 +44,16 @@ def hypothesis_boxes(camera: PinholeCamera, est: TrackEstimates, max_range: floa
     return est.ids[inside], boxes[inside]
 
 
-def network_tracks(estimates: dict[str, TrackEstimates]) -> tuple[np.ndarray, np.ndarray]:
+AGREEMENT_M = 1.0
+"""How far, in metres, a camera's estimate may lie from the group's most certain one and
+still be taken for the same person (see :func:`network_tracks`).  Cameras that see one
+person agree to a few decimetres (the consensus pulls them together); two people under
+one id are at least a body apart, and at 1 m, the ground-plane match gate, a mean of the
+two would already miss both."""
+
+
+def network_tracks(estimates: dict[str, TrackEstimates],
+                   agreement_m: float = AGREEMENT_M) -> tuple[np.ndarray, np.ndarray]:
     """The network's ground-plane tracks: the trackers each camera reports *and
     measured itself lately*, grouped by consensus id, each group's position the
     information-weighted mean of its members (sum P^-1)^-1 sum P^-1 x.
@@ -54,7 +63,14 @@ def network_tracks(estimates: dict[str, TrackEstimates]) -> tuple[np.ndarray, np
     adds nothing the measuring camera does not report already, and it can only do
     harm: a copy that lags or drifts, or whose consensus id has not yet converged
     (more so on a moving graph, sec. 6.1), would count as a second person.  So every
-    network track is vouched for by a camera that sees the person."""
+    network track is vouched for by a camera that sees the person.
+
+    While an id link between two cameras is still being broken (two people crossed,
+    and each camera now measures a different one under the shared id), the plain mean
+    would sit between the two people and match neither.  So a group's mean takes only
+    the members within ``agreement_m`` of its most certain member (largest det P^-1):
+    the network reports the person it is surest of, and the tracker, not the
+    evaluator, sorts out the id."""
     if not estimates:
         return np.zeros(0, dtype=np.int64), np.zeros((0, 2))
     measured = np.concatenate([e.measured for e in estimates.values()])
@@ -64,10 +80,14 @@ def network_tracks(estimates: dict[str, TrackEstimates]) -> tuple[np.ndarray, np
     xy = np.concatenate([e.x[:, :2] for e in estimates.values()])[measured]
     info = np.linalg.inv(np.concatenate([e.P[:, :2, :2] for e in estimates.values()])[measured])
     uniq, inverse = np.unique(gids, return_inverse=True)
+    by_certainty = np.lexsort((-np.linalg.det(info), inverse))  # group, then surest first
+    group_starts = np.searchsorted(inverse[by_certainty], np.arange(len(uniq)))
+    surest = by_certainty[group_starts]
+    agree = np.linalg.norm(xy - xy[surest[inverse]], axis=1) <= agreement_m
     info_sum = np.zeros((len(uniq), 2, 2))
     vec_sum = np.zeros((len(uniq), 2))
-    np.add.at(info_sum, inverse, info)
-    np.add.at(vec_sum, inverse, np.einsum("nij,nj->ni", info, xy))
+    np.add.at(info_sum, inverse[agree], info[agree])
+    np.add.at(vec_sum, inverse[agree], np.einsum("nij,nj->ni", info[agree], xy[agree]))
     return uniq, np.linalg.solve(info_sum, vec_sum[..., None])[..., 0]
 
 

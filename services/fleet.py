@@ -20,7 +20,7 @@ from sim_bridge.vehicle import Mode, Setpoint, Vehicle
 
 class InProcessFleet:
     """Flying drones, their pilots and their viewpoints (the centre-hover rule until a
-    policy gives others)."""
+    viewpoint policy sets others in ``viewpoints``)."""
 
     def __init__(self, site: Site, drone_ids: list[str]):
         self.site = site
@@ -49,6 +49,11 @@ class InProcessFleet:
                                                   tuple(map(float, cmd.velocity)),
                                                   yaw_deg=cmd.yaw_deg))
                 vehicle.step(self.dt)
+
+    def poses(self) -> dict[str, np.ndarray]:
+        """Each drone's (x, y, yaw in radians): what a viewpoint policy reads."""
+        return {d: np.array([v.position[0], v.position[1], np.radians(v.yaw_deg)])
+                for d, v in self.vehicles.items()}
 
     def positions(self) -> dict[str, np.ndarray]:
         return {d: np.asarray(v.position, float) for d, v in self.vehicles.items()}

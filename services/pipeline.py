@@ -21,6 +21,7 @@ from sim_bridge.world import World
 
 from .evaluator import Evaluator
 from .fleet import InProcessFleet
+from .perception import InProcessPerception
 
 MODES = ("collaborative", "single-view", "centralized")
 
@@ -42,6 +43,7 @@ class RunRecord:
     truth_rows: list[tuple] = field(default_factory=list)
     interrupted: bool = False  # stopped early (Ctrl-C): the scores cover ``frames``
     drones: dict = field(default_factory=dict)  # flight figures when drones flew
+    classification: dict = field(default_factory=dict)  # TC / P when cameras classified
 
     def summary(self) -> dict:
         out = {"scene": self.site.name, "mode": self.mode, "seed": self.seed,
@@ -50,24 +52,48 @@ class RunRecord:
                "timing_ms": self.timing_ms, "messages": self.message_bytes}
         if self.drones:
             out["drones"] = self.drones
+        if self.classification:
+            out["classification"] = self.classification
         return out
 
 
 def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
               frames: int | None = None, config: TrackerConfig | None = None,
               progress: Callable[[int, int], None] | None = None,
-              drones: int = 0) -> RunRecord:
+              drones: int = 0, policy: str = "greedy", weights=None,
+              freeze_at: float | None = None, static_baseline: bool = False) -> RunRecord:
     """Run one sequence end to end and score it (image plane per camera, ground plane
     for the network).  ``drones``: how many of the site's drones fly (in-process
-    vehicles under the MPC, hovering over the scene centre) and track as cameras."""
+    vehicles under the MPC) and track as cameras; they classify the people's logos and
+    fly where ``policy`` (:data:`drone_agent.viewpoints.POLICIES`, "learned" with its
+    ``weights``) sends them, and the record gains TC / P.  The centralized filter has no
+    per-camera trackers to key beliefs by: its drones only track.
+
+    ``static_baseline``: the paper's SC instead (:meth:`Site.static_baseline`, no
+    drones): every static camera classifies, shares its evidence with its ring
+    neighbours, and TC / P are the median camera's (sec. 6.3)."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if static_baseline:
+        if drones:
+            raise ValueError("the static baseline flies no drones")
+        site = site.static_baseline()
     if not 0 <= drones <= len(site.drones):
         raise ValueError(f"{site.name} has {len(site.drones)} drones; cannot fly {drones}")
     config = config or site.tracker_config()
     drone_ids = [d.id for d in site.drones[:drones]]
     world = World(site, seed, frames, drone_ids)
     fleet = InProcessFleet(site, drone_ids) if drone_ids else None
+    classifiers = [c.id for c in site.cameras] if static_baseline else drone_ids
+    perception = None
+    if classifiers and mode != "centralized":
+        share_with = None  # drones: every other drone
+        if mode != "collaborative":
+            share_with = {c: [] for c in classifiers}
+        elif static_baseline:
+            share_with = {c: site.neighbours_of(c) for c in classifiers}
+        perception = InProcessPerception(site, classifiers, policy, share_with, freeze_at,
+                                         weights)
     n_frames = world.frames
     sensor = site.sensor
     noise = site.sensor_noise()
@@ -113,8 +139,14 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
                     trackers[c].fuse(inbox)
                 estimates = {c: trackers[c].estimates() for c in cam_ids}
                 network = None
+                if perception is not None:
+                    perception.observe(truth.frame, sensed, trackers)
+                if fleet is not None and perception is not None:
+                    fleet.viewpoints.update(perception.decide(fleet.poses(), estimates))
             t2 = time.perf_counter()
             evaluator.add(k, truth, {c: sensed[c].camera for c in cam_ids}, estimates, network)
+            if perception is not None:
+                perception.score(truth, estimates)
             t3 = time.perf_counter()
             t_sim, t_track, t_eval = t_sim + t1 - t0, t_track + t2 - t1, t_eval + t3 - t2
             if progress:
@@ -135,6 +167,9 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
         "evaluation": t_eval})
     if fleet is not None:
         rec.drones = fleet.summary()
+    if perception is not None:
+        rec.classification = perception.scores.score() | {
+            "policy": "static" if static_baseline else policy}
     rec.message_bytes = {
         "bytes_per_tracker": sent_bytes / sent_trackers if sent_trackers else 0.0,
         "bytes_per_frame_per_camera": sent_bytes / max(n_frames * len(cam_ids), 1)}

@@ -29,24 +29,45 @@ PAPER_TABLE2 = {
 }
 
 
-def _one(job: tuple[str, str, int, int]) -> dict:
-    scene, mode, seed, drones = job
-    rec = run_scene(load_site(scene), mode, seed, drones=drones)
+#: Table 1 of the paper (Street): TC / P of the static baseline (SC) and of the two
+#: mobile cameras (MC); Table 2's classification columns for every sequence (MC).
+PAPER_TABLE1_SC = {"street-sparse": (75.0, 75.0), "street-medium": (80.0, 60.0),
+                   "street-busy": (70.83, 58.33)}
+PAPER_TC_P = {"street-sparse": (71.5, 64.3), "street-medium": (76.2, 66.7),
+              "street-busy": (81.5, 74.1), "font-sparse": (100.0, 75.0),
+              "font-medium": (93.3, 53.35), "font-busy": (72.73, 63.63)}
+
+
+def _one(job: tuple[str, str, int, int, str]) -> dict:
+    scene, mode, seed, drones, policy = job
+    if policy == STATIC:
+        rec = run_scene(load_site(scene), mode, seed, static_baseline=True)
+    else:
+        rec = run_scene(load_site(scene), mode, seed, drones=drones, policy=policy)
     return rec.summary() | {"flying": drones}
 
 
+#: The policy name a static-baseline run's record carries (and the report's job tag).
+STATIC = "static"
+
+
 def run_grid(scenes, modes, seeds, jobs: int = 2, progress=None, drones: int = 0,
-             on_result=None) -> tuple[list[dict], list[str]]:
+             on_result=None, policies=("greedy",), static_baseline: bool = False
+             ) -> tuple[list[dict], list[str]]:
     """Every scene x mode x seed; with ``drones``, also collaborative with that many
-    drones flying (centre-hover rule) on the scenes that have them.
+    drones flying under each of ``policies`` on the scenes that have them; with
+    ``static_baseline``, also the static baseline (SC) where the site defines one.
 
     Returns the results (in grid order) and one line per run that failed: a run that
     raises is reported and the others go on, so hours of work are never lost to one.
     ``on_result(results so far)`` is called as each run finishes."""
-    grid = [(s, m, k, 0) for s in scenes for m in modes for k in seeds]
+    grid = [(s, m, k, 0, "") for s in scenes for m in modes for k in seeds]
     if drones:
-        grid += [(s, "collaborative", k, drones) for s in scenes
+        grid += [(s, "collaborative", k, drones, p) for p in policies for s in scenes
                  if len(load_site(s).drones) >= drones for k in seeds]
+    if static_baseline:
+        grid += [(s, "collaborative", k, 0, STATIC) for s in scenes
+                 if load_site(s).baseline_cameras for k in seeds]
     done: dict[int, dict] = {}
     failures = []
     with ProcessPoolExecutor(max_workers=jobs) as pool:
@@ -56,8 +77,8 @@ def run_grid(scenes, modes, seeds, jobs: int = 2, progress=None, drones: int = 0
             try:
                 done[i] = future.result()
             except Exception as exc:  # noqa: BLE001 - any failure of one run is reported
-                scene, mode, seed, flying = grid[i]
-                failures.append(f"{row_label(mode, flying)} {scene} seed {seed}: "
+                scene, mode, seed, flying, policy = grid[i]
+                failures.append(f"{row_label(mode, flying, policy)} {scene} seed {seed}: "
                                 f"{type(exc).__name__}: {exc}")
             if on_result:
                 on_result([done[k] for k in sorted(done)])
@@ -70,7 +91,7 @@ def summarize(results: list[dict]) -> dict:
     """Mean over seeds per (scene, mode) of the image-plane median and ground plane."""
     table: dict = {}
     for r in results:
-        key = (r["scene"], row_label(r["mode"], r.get("flying", 0)))
+        key = (r["scene"], _label_of(r))
         img = r["tracking"]["image_plane"]["median"]
         gnd = r["tracking"]["ground_plane"]
         table.setdefault(key, []).append(
@@ -78,8 +99,49 @@ def summarize(results: list[dict]) -> dict:
     return {k: np.mean(v, axis=0).tolist() + [len(v)] for k, v in table.items()}
 
 
-def row_label(mode: str, drones: int) -> str:
-    return f"{mode} + {drones} drones" if drones else mode
+def row_label(mode: str, drones: int, policy: str = "") -> str:
+    if policy == STATIC:
+        return "static baseline (SC)"
+    return f"{mode} + {drones} drones ({policy})" if drones else mode
+
+
+def _label_of(result: dict) -> str:
+    return row_label(result["mode"], result.get("flying", 0),
+                     result.get("classification", {}).get("policy", "hover"))
+
+
+def summarize_classification(results: list[dict]) -> dict:
+    """Per (scene, row): mean TC, mean P, mean time to classify everybody over the runs
+    that got there, how many did, and how many runs."""
+    table: dict = {}
+    for r in results:
+        c = r.get("classification")
+        if c and c["tc"] is not None:
+            table.setdefault((r["scene"], _label_of(r)), []).append(
+                (c["tc"], c["p"], c["time_to_all_s"]))
+    out = {}
+    for key, rows in table.items():
+        times = [t for _, _, t in rows if t is not None]
+        out[key] = (float(np.mean([r[0] for r in rows])), float(np.mean([r[1] for r in rows])),
+                    float(np.mean(times)) if times else None, len(times), len(rows))
+    return out
+
+
+def classification_markdown(summary: dict) -> str:
+    """TC / P table (Table 1 and Table 2's classification columns) beside the paper's."""
+    if not summary:
+        return ""
+    scenes = sorted({k[0] for k in summary}, key=lambda s: (SEQUENCES + (s,)).index(s))
+    lines = ["| sequence | cameras | TC | P | time to all (s) | runs all classified | "
+             "paper TC / P (MC) | paper TC / P (SC) |", "|---|---|---|---|---|---|---|---|"]
+    for s in scenes:
+        for label in sorted(k[1] for k in summary if k[0] == s):
+            tc, p, t, reached, runs = summary[(s, label)]
+            mc = " / ".join(f"{x:.1f}" for x in PAPER_TC_P[s]) if s in PAPER_TC_P else ""
+            sc = " / ".join(f"{x:.1f}" for x in PAPER_TABLE1_SC[s]) if s in PAPER_TABLE1_SC else ""
+            lines.append(f"| {s} | {label} | {tc:.1f} | {p:.1f} | "
+                         f"{'' if t is None else f'{t:.1f}'} | {reached} / {runs} | {mc} | {sc} |")
+    return "\n".join(lines)
 
 
 def markdown(summary: dict) -> str:
@@ -100,7 +162,8 @@ def markdown(summary: dict) -> str:
 
 
 def main_report(seeds: int, jobs: int, json_path: str | None, scenes=SEQUENCES,
-                drones: int = 0) -> tuple[str, bool]:
+                drones: int = 0, policies=("greedy",), static_baseline: bool = False
+                ) -> tuple[str, bool]:
     """The results table (and the failed runs, if any) and whether every run succeeded."""
     from .cli import Progress
 
@@ -115,8 +178,11 @@ def main_report(seeds: int, jobs: int, json_path: str | None, scenes=SEQUENCES,
 
     results, failures = run_grid(scenes, MODES, range(seeds), jobs,
                                  Progress("report", unit="runs"), drones,
-                                 save if json_path else None)
+                                 save if json_path else None, policies, static_baseline)
     table = markdown(summarize(results))
+    classification = classification_markdown(summarize_classification(results))
+    if classification:
+        table += "\n\n" + classification
     if failures:
         table += "\n\nfailed runs (not in the means):\n" + "\n".join(failures)
     return table, not failures

@@ -16,8 +16,9 @@ Conventions follow :mod:`camera_agent.geometry` (x, y on the ground, z up, metre
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -299,6 +300,19 @@ def _inside_rects(points: np.ndarray, rects: np.ndarray, tol: float = 1e-9) -> n
     return inside.any(axis=-1)
 
 
+def _check_placed(earlier_ids: list[str], placed: list[tuple[str, Sequence[float]]],
+                  what: str, bounds: "Bounds | None") -> None:
+    """Ids of the newly ``placed`` (id, point) unique among all cameras and drones and
+    safe for the id spaces, and each point near the bounds; ``what`` names point ``i``
+    of id ``id`` in the error."""
+    ids = earlier_ids + [pid for pid, _ in placed]
+    _check_unique(ids, "camera/drone")
+    _check_id_spaces(ids)
+    if bounds is not None:
+        for i, (pid, point) in enumerate(placed):
+            _check_near(point, bounds, what.format(i=i, id=pid))
+
+
 class Site(_Strict):
     """A validated scene: area, pedestrians' walking graph, cameras, drones, sensor model."""
 
@@ -315,6 +329,9 @@ class Site(_Strict):
     graph: list[tuple[str, str]] = Field(
         default_factory=list, description="undirected communication edges between cameras")
     drones: list[DroneSpec] = Field(default_factory=list)
+    baseline_cameras: list[CameraSpec] = Field(
+        default_factory=list, description="the static baseline's extra cameras (the paper's "
+        "SC, sec. 6.3): with the site's cameras, a ring of static cameras without drones")
     pedestrians: PedestrianSpec = PedestrianSpec(count=0)
     sensor: SensorModel = SensorModel()
     mesh: MeshSpec = MeshSpec()
@@ -417,14 +434,19 @@ class Site(_Strict):
     @field_validator("drones")
     @classmethod
     def _drones_placed(cls, drones, info: ValidationInfo):
-        camera_ids = [c.id for c in info.data.get("cameras") or []]
-        _check_unique(camera_ids + [d.id for d in drones], "camera/drone")
-        _check_id_spaces(camera_ids + [d.id for d in drones])
-        bounds = info.data.get("bounds")
-        if bounds is not None:
-            for i, d in enumerate(drones):
-                _check_near(d.start, bounds, f"drone {i} ('{d.id}') start")
+        _check_placed([c.id for c in info.data.get("cameras") or []],
+                      [(d.id, d.start) for d in drones], "drone {i} ('{id}') start",
+                      info.data.get("bounds"))
         return drones
+
+    @field_validator("baseline_cameras")
+    @classmethod
+    def _baseline_placed(cls, extra, info: ValidationInfo):
+        _check_placed([c.id for c in info.data.get("cameras") or []]
+                      + [d.id for d in info.data.get("drones") or []],
+                      [(c.id, c.position) for c in extra],
+                      "baseline camera {i} ('{id}') position", info.data.get("bounds"))
+        return extra
 
     @field_validator("flight")
     @classmethod
@@ -515,6 +537,23 @@ class Site(_Strict):
     def camera_models(self) -> dict[str, PinholeCamera]:
         """Static cameras by id, as pinhole models built from the field of view."""
         return {c.id: c.model() for c in self.cameras}
+
+    def static_baseline(self) -> "Site":
+        """The paper's static-camera baseline (SC, sec. 6.3): the site's cameras and its
+        ``baseline_cameras``, no drones, in a ring where each camera talks to its two
+        neighbours.  The ring follows the cameras' bearing from the scene centre, which
+        for cameras round a scene's edge pairs each with its nearest on either side."""
+        if not self.baseline_cameras:
+            raise SiteError(f"{self.name}: no baseline_cameras, so no static baseline "
+                            f"(add [[baseline_cameras]] tables to the site file)")
+        b = self.bounds
+        centre = ((b.x_min + b.x_max) / 2, (b.y_min + b.y_max) / 2)
+        cameras = list(self.cameras) + list(self.baseline_cameras)
+        order = sorted(cameras, key=lambda c: math.atan2(c.position[1] - centre[1],
+                                                         c.position[0] - centre[0]))
+        ring = [(order[i].id, order[(i + 1) % len(order)].id) for i in range(len(order))]
+        return self.model_copy(update={"cameras": cameras, "graph": ring, "drones": [],
+                                       "baseline_cameras": []})
 
     def neighbours_at(self, drone_positions: Mapping[str, np.ndarray]) -> dict[str, list[str]]:
         """Every camera's and flying drone's neighbours with the drones at these

@@ -146,6 +146,20 @@ def test_freeze_stops_own_updates_once_confident():
     assert (frozen.belief(np.array([4])) == other.belief(np.array([4]))).all()
 
 
+def test_latest_observation_is_the_last_output_even_when_frozen():
+    rng = np.random.default_rng(5)
+    table = BeliefTable("a", G, freeze_at=0.95)
+    sure = np.full((1, G), 0.001)
+    sure[0, 2] = 1 - 5e-3
+    table.observe(np.array([4]), sure, np.array([True]))  # classified: frozen from now on
+    p = random_probs(rng, 3)
+    table.observe(np.array([4, 7, 4]), p, np.array([True, True, False]))
+    np.testing.assert_allclose(table.latest_observation(np.array([4, 7, 9])),
+                               [p[0], p[1], np.full(G, 1 / G)])
+    # the frozen belief did not take p[0]
+    assert table.belief(np.array([4]))[0, 2] == pytest.approx(sure[0, 2])
+
+
 @pytest.mark.parametrize("call, message", [
     (lambda t: t.receive("me", np.array([1]), np.zeros((1, G))), "count twice"),
     (lambda t: t.receive("b", np.array([1, 1]), np.zeros((2, G))), "unique"),

@@ -94,3 +94,27 @@ def test_bad_input_names_what_is_wrong(kwargs, message):
                 truth_xy=np.zeros((1, 2)), truth_classes=np.array([0])) | kwargs
     with pytest.raises(ValueError, match=message):
         classification_scores(**args)
+
+
+def test_accumulator_scores_the_last_frame_and_the_median_camera():
+    from services.classification import ClassificationAccumulator
+    truth_xy, classes = np.array([[0.0, 0.0], [10.0, 0.0]]), np.array([0, 2])
+    acc = ClassificationAccumulator(["d1", "d2", "d3"])
+    unsure = np.stack([belief(0, 0.5), belief(2, 0.5)])
+    right = np.stack([belief(0, 0.99), belief(2, 0.99)])
+    half = np.stack([belief(0, 0.99), belief(3, 0.5)])
+    frames = [  # d1 gets everybody at t=1, d2 at t=2, d3 never (one of two)
+        {"d1": unsure, "d2": unsure, "d3": unsure},
+        {"d1": right, "d2": unsure, "d3": half},
+        {"d1": right, "d2": right, "d3": half},
+    ]
+    for t, beliefs in enumerate(frames):
+        acc.add(float(t), truth_xy, classes, {c: (truth_xy, b) for c, b in beliefs.items()})
+    s = acc.score()
+    assert s["per_camera"]["d1"] == {"tc": 100.0, "p": 100.0, "time_to_all_s": 1.0}
+    assert s["per_camera"]["d3"] == {"tc": 50.0, "p": 50.0, "time_to_all_s": None}
+    assert (s["tc"], s["p"], s["time_to_all_s"]) == (100.0, 100.0, 2.0)
+    # the median camera never got there: no time
+    acc2 = ClassificationAccumulator(["a", "b"])
+    acc2.add(0.0, truth_xy, classes, {"a": (truth_xy, right), "b": (truth_xy, half)})
+    assert acc2.score()["time_to_all_s"] is None

@@ -190,7 +190,7 @@ def test_the_pilot_leads_the_autopilots_velocity_lag():
 def test_flying_drones_reach_their_viewpoints_and_join_the_tracking():
     site = load_site("street-busy")
     static = run_scene(site, "collaborative", 0, 160)
-    flying = run_scene(site, "collaborative", 0, 160, drones=2)
+    flying = run_scene(site, "collaborative", 0, 160, drones=2, policy="hover")
     assert flying.drones["geofence_breaches"] == 0
     assert flying.drones["mpc_fallbacks"] == 0
     assert max(flying.drones["distance_to_viewpoint_m"].values()) < 0.5

@@ -277,3 +277,29 @@ def test_fuse_without_messages_equals_single_view(n):
         one.fuse([])
         two.fuse([two.outgoing().empty("other", k, k * DT)] * n)
     np.testing.assert_allclose(one.tracks.x, two.tracks.x)
+
+
+def test_each_detection_names_the_tracker_it_went_to():
+    cams = {"a": camera(0, 0, 0), "b": camera(30, 0, 180)}
+    trackers = make(["a", "b"])
+    people = lambda k: ([1, 2], np.array([walk([12, -2], [0.5, 0], k), walk([14, 3], [0, 0], k)]),
+                        {"a", "b"})
+    for k in range(4):
+        step(trackers, cams, {"a": ["b"], "b": ["a"]}, people(k), k)
+    a = trackers["a"]
+    boxes, depth, feats = detections(cams["a"], people(4))
+    # a sliver at the image border is dropped by the measurement model: no tracker
+    sliver = np.array([[cams["a"].width - 0.5, 300.0, cams["a"].width, 700.0]])
+    a.observe(4, 4 * DT, cams["a"], np.vstack([boxes[::-1], sliver]),
+              np.append(depth[::-1], 10.0), np.vstack([feats[::-1], features([9])]))
+    owners = a.detection_trackers
+    assert owners[-1] == -1 and len(owners) == 3
+    # the same trackers as in the previous frames, in the detections' order
+    est = a.estimates()
+    nearest = est.ids[np.argmin(np.linalg.norm(est.x[None, :, :2] - people(4)[1][::-1, None],
+                                               axis=2), axis=1)]
+    np.testing.assert_array_equal(owners[:2], nearest)
+    # both cameras call each person by one consensus id; a tracker that is gone has none
+    gid_a = a.consensus_ids(owners[:2])
+    assert set(gid_a) == set(trackers["b"].estimates().global_ids)
+    assert a.consensus_ids(np.array([owners[0], 10_000])).tolist() == [gid_a[0], -1]

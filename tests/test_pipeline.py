@@ -22,10 +22,24 @@ def estimates(gids, xy, var, measured=True):
 
 def test_network_tracks_weigh_cameras_by_information():
     a = estimates([7, 9], [[0.0, 0.0], [10.0, 0.0]], [1.0, 1.0])
-    b = estimates([7], [[3.0, 0.0]], [2.0])  # less certain: counts half as much
+    b = estimates([7], [[0.9, 0.0]], [2.0])  # less certain: counts half as much
     ids, xy = network_tracks({"a": a, "b": b})
     assert ids.tolist() == [7, 9]
-    np.testing.assert_allclose(xy, [[1.0, 0.0], [10.0, 0.0]])
+    np.testing.assert_allclose(xy, [[0.3, 0.0], [10.0, 0.0]])
+
+
+def test_network_tracks_report_the_surest_of_two_people_under_one_id():
+    # two people crossed: camera b measures another one under a's id, 3 m away, and
+    # c agrees with b; b is surer than a, so the group is b's person (c pulls it a bit)
+    a = estimates([7, 9], [[0.0, 0.0], [10.0, 0.0]], [1.0, 1.0])
+    b = estimates([7, 9], [[3.0, 0.0], [10.5, 0.0]], [0.5, 1.0])
+    c = estimates([7], [[3.5, 0.0]], [0.5])
+    ids, xy = network_tracks({"a": a, "b": b, "c": c})
+    assert ids.tolist() == [7, 9]
+    np.testing.assert_allclose(xy, [[3.25, 0.0], [10.25, 0.0]])
+    # the plain mean of every member is what the gate replaces
+    _, plain = network_tracks({"a": a, "b": b, "c": c}, agreement_m=np.inf)
+    np.testing.assert_allclose(plain[0], [(0 + 6 + 7) / 5, 0.0])
 
 
 def test_network_tracks_leave_out_what_no_camera_measured():
@@ -62,29 +76,46 @@ def test_same_seed_same_numbers_and_modes_are_checked():
 
 
 def test_report_rows_average_seeds_and_keep_drone_runs_apart():
-    from services.report import markdown, summarize
+    from services.report import (classification_markdown, markdown, summarize,
+                                 summarize_classification)
 
-    def result(mode, seed, mota, flying=0):
+    def result(mode, seed, mota, flying=0, policy=None, tc=None, t_all=None):
         score = {"mota": mota, "idf1": 80.0, "motp": 70.0}
-        return {"scene": "street-busy", "mode": mode, "seed": seed, "flying": flying,
-                "tracking": {"image_plane": {"median": score}, "ground_plane": score}}
+        out = {"scene": "street-busy", "mode": mode, "seed": seed, "flying": flying,
+               "tracking": {"image_plane": {"median": score}, "ground_plane": score}}
+        if policy:
+            out["classification"] = {"tc": tc, "p": tc - 10, "time_to_all_s": t_all,
+                                     "policy": policy}
+        return out
 
-    summary = summarize([result("collaborative", 0, 90.0), result("collaborative", 1, 94.0),
-                         result("collaborative", 0, 96.0, flying=2),
-                         result("single-view", 0, 50.0)])
+    results = [result("collaborative", 0, 90.0), result("collaborative", 1, 94.0),
+               result("collaborative", 0, 96.0, 2, "hover", 40.0),
+               result("collaborative", 0, 97.0, 2, "greedy", 90.0, 30.0),
+               result("collaborative", 1, 95.0, 2, "greedy", 100.0),
+               result("single-view", 0, 50.0)]
+    summary = summarize(results)
     assert summary[("street-busy", "collaborative")][0] == 92.0
-    assert summary[("street-busy", "collaborative + 2 drones")][0] == 96.0
+    assert summary[("street-busy", "collaborative + 2 drones (hover)")][0] == 96.0
+    assert summary[("street-busy", "collaborative + 2 drones (greedy)")][0] == 96.0
     rows = [line.split(" | ")[1] for line in markdown(summary).splitlines()[2:]]
-    assert rows == ["collaborative", "single-view", "collaborative + 2 drones"]
+    assert rows == ["collaborative", "single-view", "collaborative + 2 drones (greedy)",
+                    "collaborative + 2 drones (hover)"]
+    # TC and P: means over seeds; the time over the runs that classified everybody
+    cls = summarize_classification(results)
+    assert cls[("street-busy", "collaborative + 2 drones (greedy)")] == (95.0, 85.0, 30.0, 1, 2)
+    assert cls[("street-busy", "collaborative + 2 drones (hover)")] == (40.0, 30.0, None, 0, 1)
+    table = classification_markdown(cls).splitlines()
+    assert table[2].startswith("| street-busy | collaborative + 2 drones (greedy) | 95.0 | 85.0 "
+                               "| 30.0 | 1 / 2 | 81.5 / 74.1 | 70.8 / 58.3 |")
 
 
 def test_a_failing_report_run_is_listed_and_the_others_kept(monkeypatch, tmp_path):
     from services import report
 
-    def fake_run(site, mode, seed, drones=0):
+    def fake_run(site, mode, seed, drones=0, policy="greedy"):
         if seed == 1:
             raise np.linalg.LinAlgError("Singular matrix")
-        return run_scene(site, mode, seed, frames=3, drones=drones)
+        return run_scene(site, mode, seed, frames=3, drones=drones, policy=policy)
 
     monkeypatch.setattr(report, "run_scene", fake_run)
     seen = []

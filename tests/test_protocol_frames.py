@@ -11,15 +11,18 @@ from protocol import (
     SCHEMA_VERSION,
     STATE_DIM,
     UPPER_SIZE,
+    BeliefMessage,
     ControlMessage,
     EstimatesMessage,
     ProtocolError,
     SensorMessage,
     TruthMessage,
+    decode_belief,
     decode_control,
     decode_estimates,
     decode_sensor,
     decode_truth,
+    encode_belief,
     encode_control,
     encode_estimates,
     encode_sensor,
@@ -70,10 +73,19 @@ def make_estimates(n: int, seed: int = 2) -> EstimatesMessage:
     )
 
 
+def make_belief(n: int, seed: int = 3) -> BeliefMessage:
+    rng = np.random.default_rng(seed)
+    log = np.log(rng.dirichlet(np.ones(6), size=n))
+    log.flat[: min(log.size, len(AWKWARD))] = AWKWARD[: log.size]
+    return BeliefMessage(sender="drone1", frame=17, ids=rng.choice(1 << 40, size=n, replace=False),
+                         log_evidence=log)
+
+
 CODECS = {
     "sensor": (make_sensor, encode_sensor, decode_sensor),
     "truth": (make_truth, encode_truth, decode_truth),
     "estimates": (make_estimates, encode_estimates, decode_estimates),
+    "belief": (make_belief, encode_belief, decode_belief),
     "control": (
         lambda n: ControlMessage(event="end", frames=n, seed=42), encode_control, decode_control
     ),
@@ -342,3 +354,19 @@ def test_pose_and_viewpoint_messages_round_trip_and_refuse_bad_input():
         decode_viewpoint(b"\x93not a message")
     with pytest.raises(ValueError, match="NaN"):
         PoseMessage(sender="d", time=0.0, position=np.array([np.nan, 0.0, 0.0]), yaw_deg=0.0)
+
+
+def test_belief_message_refuses_repeated_ids_and_bad_evidence():
+    log = np.log(np.full((2, 6), 1 / 6))
+    with pytest.raises(ValidationError, match="consensus ids"):
+        BeliefMessage(sender="drone1", frame=0, ids=np.array([4, 4]), log_evidence=log)
+    with pytest.raises(ValidationError, match="NaN"):
+        BeliefMessage(sender="drone1", frame=0, ids=np.array([4, 5]),
+                      log_evidence=np.full((2, 6), np.nan))
+    with pytest.raises(ValidationError, match="log_evidence"):
+        BeliefMessage(sender="drone1", frame=0, ids=np.array([4, 5]), log_evidence=log[:1])
+    # float64 on the wire: a receiver conflates exactly what the sender holds
+    wire = msgpack.unpackb(encode_belief(make_belief(3)))
+    wire["e"] = wire["e"][:-8]  # one float short
+    with pytest.raises(ProtocolError, match="log_evidence"):
+        decode_belief(pack(wire))

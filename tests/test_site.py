@@ -7,6 +7,8 @@ import pytest
 
 from sim_bridge.site import SensorModel, SiteError, builtin_sites, load_site
 
+from site_files import assert_site_error, street_variant
+
 
 def write(tmp_path: Path, name: str, text: str) -> Path:
     path = tmp_path / name
@@ -153,3 +155,27 @@ def test_tracker_overrides(tmp_path):
     assert cfg.max_misses == 12 and isinstance(cfg.max_misses, int)
     assert cfg.lda_gate == 4.5
     assert load_site("street").tracker_config().max_misses == 30
+
+
+def test_static_baseline_is_a_ring_of_five_without_drones():
+    for name in ("street-busy", "font-medium"):
+        site = load_site(name)
+        sc = site.static_baseline()
+        ids = [c.id for c in sc.cameras]
+        assert ids == ["cam1", "cam2", "cam3", "cam4", "cam5"] and sc.drones == []
+        # a ring: every camera has exactly its two neighbours and one walk visits all
+        assert all(len(sc.neighbours_of(c)) == 2 for c in ids)
+        seen, here, previous = ["cam1"], "cam1", None
+        for _ in range(4):
+            here, previous = next(n for n in sc.neighbours_of(here) if n != previous), here
+            seen.append(here)
+        assert sorted(seen) == ids
+        assert site.cameras == sc.cameras[:3]  # the site itself is untouched
+
+
+def test_static_baseline_errors_name_the_site_and_the_key(tmp_path):
+    path = street_variant(tmp_path, '[[baseline_cameras]]\nid = "cam2"\n'
+                                    'position = [40.0, -2.0, 5.0]\nyaw_deg = 40.0\npitch_deg = 20.0\n')
+    assert_site_error(path, "baseline_cameras", "camera/drone")
+    with pytest.raises(SiteError, match="no baseline_cameras, so no static baseline"):
+        load_site("street-busy").model_copy(update={"baseline_cameras": []}).static_baseline()
