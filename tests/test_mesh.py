@@ -314,16 +314,35 @@ def test_ctrl_c_on_up_scores_what_arrived_and_leaves_no_orphans(tmp_path):
     reader.start()
     try:
         assert scored.wait(120), "".join(err)[-2000:]
+        # up's own children (router, evaluator, agents, simulator), not any other
+        # ommatidia process that happens to run on the machine
+        children = [int(p) for p in subprocess.run(["pgrep", "-P", str(proc.pid)],
+                                                    capture_output=True, text=True).stdout.split()]
+        assert len(children) >= 5
         proc.send_signal(signal.SIGINT)
         code = proc.wait(60)
     finally:
         if proc.poll() is None:
             proc.kill()
-    reader.join(5)
+        reader.join(5)
+        proc.stdout.close()
+        proc.stderr.close()
     assert code == 130, "".join(err)[-2000:]
     data = json.loads((tmp_path / "m.json").read_text())
     assert data["interrupted"] is True and 0 < data["frames"] < 500
     time.sleep(0.5)
-    left = subprocess.run(["pgrep", "-f", "services.cli .* street-crowd"], capture_output=True,
-                          text=True).stdout.split()
+
+    def alive(pid: int) -> bool:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        # an exited orphan is a zombie until init reaps it: that is gone too
+        try:
+            with open(f"/proc/{pid}/stat") as stat:
+                return stat.read().split(")")[-1].split()[0] != "Z"
+        except FileNotFoundError:  # reaped meanwhile
+            return False
+
+    left = [p for p in children if alive(p)]
     assert left == [], f"orphans: {left}"
