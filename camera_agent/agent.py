@@ -11,6 +11,12 @@ and, before fusing each frame, recomputes its neighbours from the poses no older
 ``pose_max_age`` and (un)subscribes accordingly.  A drone without a fresh pose is not in
 the graph.
 
+A classifying camera (every drone; every static camera of the static baseline) also runs
+:class:`drone_agent.sharing.SharedBeliefs` (issue 7): after each frame's fuse it fuses
+its classifier outputs, publishes its own evidence on ``belief/<cam>``, takes its peers'
+from their concrete keys, and reports each tracker's belief with its estimates; a drone
+hooks its viewpoint decision onto the same moment (``on_estimates``).
+
 Frame-synchronous mode (simulation): frame k is fused once every neighbour's frame-k
 message is in or the deadline passes, then the agent goes on with what it has; a missing
 or dead neighbour never blocks it.  Real-time mode: the agent runs on the frames as they
@@ -40,7 +46,7 @@ from .manager import CameraTracker
 class CameraAgent:
     def __init__(self, site: Site, camera_id: str, settings: MeshSettings,
                  deadline_ms: float = 100.0, realtime: bool = False, max_age_ms: float = 500.0,
-                 pose_max_age_s: float = 2.0):
+                 pose_max_age_s: float = 2.0, shared=None, on_estimates=None):
         static, drones = [c.id for c in site.cameras], [d.id for d in site.drones]
         if camera_id not in static + drones:
             known = ", ".join(static + drones)
@@ -48,7 +54,12 @@ class CameraAgent:
         self.site, self.camera_id, self.settings = site, camera_id, settings
         self.drones = [d for d in drones if d != camera_id]
         self.neighbours = site.neighbours_of(camera_id) if camera_id in static else []
-        self.poses: dict[str, tuple[float, np.ndarray]] = {}  # drone -> (arrival, position)
+        # drone -> (arrival, position, yaw in degrees)
+        self.poses: dict[str, tuple[float, np.ndarray, float]] = {}
+        self.shared, self.on_estimates = shared, on_estimates
+        self._pub_belief = None
+        self._belief_frames: dict[str, int] = {}  # peer -> latest frame of its evidence
+        self.beliefs_received: dict[str, int] = {}  # belief messages per peer
         self.pose_max_age = pose_max_age_s
         self.deadline = deadline_ms / 1e3
         self.realtime, self.max_age = realtime, max_age_ms / 1e3
@@ -94,21 +105,60 @@ class CameraAgent:
     def _on_pose(self, sample) -> None:
         got = self._decode_from(sample, decode_pose, "pose")
         if got is not None:
-            self.set_pose(got[0], got[1].position)
+            self.set_pose(got[0], got[1].position, got[1].yaw_deg)
 
-    def set_pose(self, drone: str, position: np.ndarray) -> None:
-        """A drone's latest position (a drone's agent sets its own from telemetry)."""
+    def _on_belief(self, sample) -> None:
+        owner = keys.last_chunk(sample.key_expr)
+        try:
+            msg = self.shared.receive(sample.payload.to_bytes(), owner)
+        except ProtocolError as err:
+            self.dropped += 1
+            say(f"{self.camera_id}: dropped a belief from {owner}: {err}")
+            return
         with self._arrived:
-            self.poses[drone] = (time.monotonic(), np.asarray(position, dtype=float))
+            self.beliefs_received[owner] = self.beliefs_received.get(owner, 0) + 1
+            self._belief_frames[msg.sender] = max(msg.frame,
+                                                  self._belief_frames.get(msg.sender, -1))
+            self._arrived.notify_all()
+
+    def _wait_for_beliefs(self, frame: int) -> None:
+        """Frame-synchronous: wait (until the deadline) for this frame's evidence from
+        every peer that takes part: a static camera always, a drone while its pose is
+        fresh (one that is not flying never sends).  Then the beliefs reported and acted
+        on are those `ommatidia run` computes."""
+        flying = self._fresh_poses()
+        drones = {d.id for d in self.site.drones}
+        wanted = [p for p in self.shared.peers if p not in drones or p in flying]
+        give_up = time.monotonic() + self.deadline
+        with self._arrived:
+            while (any(self._belief_frames.get(p, -1) < frame for p in wanted)
+                   and (left := give_up - time.monotonic()) > 0):
+                self._arrived.wait(left)
+
+    def set_pose(self, drone: str, position: np.ndarray, yaw_deg: float) -> None:
+        """A drone's latest pose (a drone's agent sets its own from telemetry)."""
+        with self._arrived:
+            self.poses[drone] = (time.monotonic(), np.asarray(position, dtype=float),
+                                 float(yaw_deg))
+
+    def _fresh_poses(self) -> dict[str, tuple[np.ndarray, float]]:
+        now = time.monotonic()
+        with self._arrived:
+            return {d: (p, yaw) for d, (t, p, yaw) in self.poses.items()
+                    if now - t <= self.pose_max_age}
+
+    def drone_poses(self) -> dict[str, np.ndarray]:
+        """Every drone with a fresh pose as (x, y, yaw in radians): what a viewpoint
+        policy reads."""
+        return {d: np.array([p[0], p[1], np.radians(yaw)])
+                for d, (p, yaw) in self._fresh_poses().items()}
 
     def current_neighbours(self) -> list[str]:
         """The neighbours now: the static graph plus the drones placed by their fresh
         poses (sec. 6.1); a drone that does not know where it is talks to nobody."""
         if not self.site.drones:
             return self.neighbours
-        now = time.monotonic()
-        with self._arrived:
-            fresh = {d: p for d, (t, p) in self.poses.items() if now - t <= self.pose_max_age}
+        fresh = {d: p for d, (p, _) in self._fresh_poses().items()}
         if self.camera_id in {d.id for d in self.site.drones} and self.camera_id not in fresh:
             return []
         return self.site.neighbours_at(fresh).get(self.camera_id, [])
@@ -129,7 +179,8 @@ class CameraAgent:
                 "frame": self.frame, "cycle_ms": round(self.cycle_ms, 3),
                 "neighbours": self.neighbours,
                 "mode": "realtime" if self.realtime else "frame-synchronous",
-                "received": dict(self.received), "dropped": self.dropped}
+                "received": dict(self.received), "dropped": self.dropped,
+                "beliefs_received": dict(self.beliefs_received)}
 
     # -- the loop ---------------------------------------------------------------------
     def _neighbour_messages(self, frame: int) -> list:
@@ -167,11 +218,21 @@ class CameraAgent:
         start = time.perf_counter()
         self.tracker.fuse(inbox)
         est = self.tracker.estimates()
+        beliefs = np.zeros((len(est.ids), 0))
+        if self.shared is not None:
+            self._pub_belief.put(self.shared.observe(s.frame, s.class_probs, s.class_observed,
+                                                     self.tracker))
+            if not self.realtime:
+                self._wait_for_beliefs(s.frame)
+            beliefs = self.shared.beliefs(est.global_ids)[0]
         self.cycle_ms = 1e3 * (computing + time.perf_counter() - start)
         self.frame = s.frame
         pub_estimates.put(encode_estimates(EstimatesMessage(
             sender=self.camera_id, frame=s.frame, cycle_ms=self.cycle_ms, ids=est.ids,
-            global_ids=est.global_ids, x=est.x, P=est.P, measured=est.measured)))
+            global_ids=est.global_ids, x=est.x, P=est.P, measured=est.measured,
+            beliefs=beliefs)))
+        if self.on_estimates is not None:
+            self.on_estimates(est)
 
     def _follow_graph(self) -> None:
         """Subscribe to the tracks of exactly the current neighbours."""
@@ -210,6 +271,11 @@ class CameraAgent:
                 *(session.declare_subscriber(keys.pose(site, d), self._on_pose)
                   for d in self.drones),
             ]
+            if self.shared is not None:
+                declared += [session.declare_subscriber(keys.belief(site, peer), self._on_belief)
+                             for peer in self.shared.peers]
+                self._pub_belief = session.declare_publisher(keys.belief(site, me))
+                declared.append(self._pub_belief)
             self._follow_graph()
             pub_tracks = session.declare_publisher(keys.tracks(site, me))
             pub_estimates = session.declare_publisher(keys.estimates(site, me))

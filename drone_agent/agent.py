@@ -9,6 +9,13 @@ first), then every tau_l = 0.05 s read the telemetry, solve the MPC of eq. (13) 
 the current viewpoint (:class:`drone_agent.pilot.Pilot`) and stream the setpoint.  On
 exit it lands (or holds, by flag).
 
+Viewpoints (issue 7): the drone classifies the people it tracks and shares its evidence
+with the other drones (:class:`drone_agent.sharing.SharedBeliefs`), and after every frame
+(tau_h at the sites' 4 Hz) chooses its next viewpoint on board with ``policy`` (the
+centre-hover rule, the greedy baseline or the learned network) from its own tracker's
+estimates, the shared beliefs and the drones' poses; or, with ``viewpoints="mesh"``, it
+flies whatever a planner publishes for it.
+
 Failsafes: no fresh viewpoint for ``VIEWPOINT_TIMEOUT_S`` -> the autopilot holds (its own
 hold mode, no setpoints) until one comes; heartbeat lost for 2 s -> stop streaming (the
 autopilot's own failsafe flies) while the link reconnects by itself, and resume from
@@ -36,7 +43,8 @@ from sim_bridge.vehicle import (Geofence, ned_to_site, ned_velocity_to_site, ned
 
 from .flight import FlightError, FlightLink
 from .pilot import Pilot, reached
-from .viewpoints import centre_viewpoints
+from .sharing import SharedBeliefs
+from .viewpoints import ViewpointChooser, centre_viewpoints
 
 #: No viewpoint recommendation for this long: hold (the issue's failsafe).
 VIEWPOINT_TIMEOUT_S = 1.0
@@ -202,7 +210,8 @@ def goto(flight: Flight, viewpoint: np.ndarray, timeout_s: float = GOTO_TIMEOUT_
 
 class Viewpoints:
     """The latest viewpoint for one drone and when it came: from the mesh (a planner
-    publishing on ``viewpoint/<drone>``) or, with ``rule``, the centre-hover rule."""
+    publishing on ``viewpoint/<drone>``), from its own decisions (:meth:`put`) or, with
+    ``rule``, the centre-hover rule."""
 
     def __init__(self, site: Site, drone_id: str, rule: bool):
         self.drone_id = drone_id
@@ -210,6 +219,9 @@ class Viewpoints:
             if rule else None
         self._latest: tuple[float, np.ndarray] | None = None
         self.dropped = 0
+
+    def put(self, viewpoint: np.ndarray) -> None:
+        self._latest = (time.monotonic(), np.asarray(viewpoint, dtype=float))
 
     def on_sample(self, sample) -> None:
         try:
@@ -220,7 +232,7 @@ class Viewpoints:
             self.dropped += 1
             say(f"{self.drone_id}: dropped a viewpoint: {err}")
             return
-        self._latest = (time.monotonic(), np.append(msg.position, msg.yaw_deg))
+        self.put(np.append(msg.position, msg.yaw_deg))
 
     def current(self) -> np.ndarray | None:
         """The viewpoint to fly to now, None when the last one is older than
@@ -233,13 +245,19 @@ class Viewpoints:
 
 
 def run_drone(site: Site, drone_id: str, url: str, settings: MeshSettings | None,
-              viewpoint: np.ndarray | None, on_exit: str = "land", rule: bool = True,
+              viewpoint: np.ndarray | None, on_exit: str = "land", viewpoints: str = "own",
+              policy: str = "greedy", weights=None, freeze_at: float | None = None,
               deadline_ms: float = 100.0, health_timeout_s: float = 120.0) -> int:
     """The whole drone process: ``viewpoint`` given -> `--goto` (no mesh); otherwise fly
-    the viewpoints and track on the mesh until the run ends or Ctrl-C."""
+    the viewpoints (``viewpoints``: "own", chosen by ``policy``, or "mesh") and track and
+    classify on the mesh until the run ends or Ctrl-C."""
     from camera_agent.agent import CameraAgent
 
     stop = Stop()
+    team = [d.id for d in site.drones]
+    # before taking off: a bad policy or weights file is an error on the ground
+    chooser = (ViewpointChooser(site, drone_id, team, policy, weights)
+               if viewpoint is None and viewpoints == "own" and policy != "hover" else None)
     if viewpoint is not None:
         check_in_fence(Geofence.for_site(site.bounds, site.flight), viewpoint)
     link = FlightLink(url, on_link_change=lambda ok: say(
@@ -251,13 +269,18 @@ def run_drone(site: Site, drone_id: str, url: str, settings: MeshSettings | None
             goto(flight, viewpoint, stop=stop)
             say(f"{drone_id}: reached {viewpoint.tolist()}")
             return 0
-        tracking = CameraAgent(site, drone_id, settings, deadline_ms)
-        views = Viewpoints(site, drone_id, rule)
+        views = Viewpoints(site, drone_id, rule=viewpoints == "own" and policy == "hover")
+        shared = SharedBeliefs(drone_id, site.classifier_params().classes,
+                               [d for d in team if d != drone_id], freeze_at)
+        tracking = CameraAgent(site, drone_id, settings, deadline_ms, shared=shared)
+        if chooser is not None:
+            tracking.on_estimates = lambda est: views.put(
+                chooser.decide(tracking.drone_poses(), est, shared))
         session = open_session(settings)
         try:
             flying = threading.Thread(target=_fly, name=f"{drone_id} flight",
                                       args=(flight, views, tracking, session, stop), daemon=True)
-            declared = [] if rule else [session.declare_subscriber(
+            declared = [] if viewpoints == "own" else [session.declare_subscriber(
                 keys.viewpoint(site.name, drone_id), views.on_sample)]
             flying.start()
             try:
@@ -299,7 +322,7 @@ def _fly(flight: Flight, views: Viewpoints, tracking, session, stop: Stop) -> No
                 flight.streaming, pose = False, None  # resume, mode and all, next time
             if pose is not None:
                 position, yaw = pose
-                tracking.set_pose(flight.drone_id, position)
+                tracking.set_pose(flight.drone_id, position, yaw)
                 pub.put(encode_pose(PoseMessage(sender=flight.drone_id, time=time.time(),
                                                 position=position, yaw_deg=yaw)))
             tick += period

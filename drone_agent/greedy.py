@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from drone_agent.policy import heading_from_velocity
+from drone_agent.decision import heading_from_velocity
 
 #: The greedy baseline stands this far in front of its person: the foot point is then in
 #: the lower part of the 45-degree camera's image from 10 m up, where the logo is largest.

@@ -45,6 +45,7 @@ import torch
 from torch import nn
 
 from drone_agent.beliefs import CLASSIFIED_THRESHOLD
+from drone_agent.decision import STEP_S, heading_from_velocity, to_drone_frame
 
 #: o^p: x, y, cos and sin of the relative heading, vx, vy, is_drone.
 PHYSICAL_DIM = 7
@@ -54,10 +55,6 @@ CLASS_DIM = 3
 ACTION_DIM = 3
 #: Relative positions are divided by this, so people within a camera's reach are O(1).
 POSITION_SCALE_M = 10.0
-#: Below this speed a tracker's velocity gives no usable heading.
-MIN_HEADING_SPEED_M_S = 0.2
-#: The policy's period tau_h (NOTES: 0.25 s).
-STEP_S = 0.25
 #: NOTES: at test time the action is read as a viewpoint 3 a_xy metres away.
 VIEWPOINT_REACH_M = 3.0
 #: NOTES: a yaw change of up to 60 deg/s over one step.
@@ -113,23 +110,6 @@ def information_fraction(p: np.ndarray) -> np.ndarray:
     """(H(uniform) - H(p)) / H(uniform): 0 for the uniform vector, 1 for a certain one."""
     g = np.asarray(p).shape[-1]
     return 1.0 - entropy_bits(p) / math.log2(g)
-
-
-def heading_from_velocity(velocity: np.ndarray, min_speed: float = MIN_HEADING_SPEED_M_S
-                          ) -> tuple[np.ndarray, np.ndarray]:
-    """Heading (radians) of each velocity (..., 2) and whether it is known (speed above
-    ``min_speed``: a tracker cannot tell which way a standing person faces)."""
-    velocity = np.asarray(velocity, dtype=float)
-    speed = np.linalg.norm(velocity, axis=-1)
-    return np.arctan2(velocity[..., 1], velocity[..., 0]), speed >= min_speed
-
-
-def to_drone_frame(vectors: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    """World-frame ground vectors (..., K, 2) in the frame of drones with yaw (...,):
-    R(yaw)^T v, x forward, y to the left."""
-    c, s = np.cos(yaw)[..., None], np.sin(yaw)[..., None]
-    return np.stack([c * vectors[..., 0] + s * vectors[..., 1],
-                     -s * vectors[..., 0] + c * vectors[..., 1]], axis=-1)
 
 
 def encode_observation(person_xy: np.ndarray, person_velocity: np.ndarray,

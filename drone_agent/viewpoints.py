@@ -13,6 +13,8 @@ from __future__ import annotations
 import numpy as np
 
 from drone_agent.beliefs import CLASSIFIED_THRESHOLD
+from drone_agent.decision import STEP_S
+from drone_agent.greedy import GREEDY_STANDOFF_M, greedy_viewpoints
 from sim_bridge.site import Site
 
 #: Distance between neighbouring drones on the axis: well over any position error.
@@ -73,12 +75,14 @@ class ViewpointChooser:
         self.hover = centre_viewpoints(site, sorted(team))[drone_id]
         self.network = None
         if policy == "learned":
-            from .policy import load_policy
+            # drone_agent.policy loads torch (seconds): only a drone that needs it waits
+            from . import policy as network_policy
+            self._network_policy = network_policy
             if weights is None:
                 raise PolicyError("the learned policy needs its weights file (written by "
                                   "`ommatidia train-policy`)")
             try:
-                self.network = load_policy(weights)
+                self.network = network_policy.load_policy(weights)
             except FileNotFoundError:
                 raise PolicyError(f"policy weights {weights}: no such file") from None
             except Exception as err:  # noqa: BLE001 - torch raises many kinds for a bad file
@@ -86,19 +90,27 @@ class ViewpointChooser:
                                   f"state_dict ({type(err).__name__}: "
                                   f"{str(err).splitlines()[0][:120]})") from None
 
+    def decide(self, poses: dict[str, np.ndarray], estimates, shared) -> np.ndarray:
+        """:meth:`choose` from this drone's tracker ``estimates`` (a
+        :class:`camera_agent.manager.TrackEstimates`) and its
+        :class:`drone_agent.sharing.SharedBeliefs`."""
+        belief, latest = shared.beliefs(estimates.global_ids)
+        return self.choose(poses, estimates.x[:, :2], estimates.x[:, 5:7], belief, latest)
+
     def choose(self, poses: dict[str, np.ndarray], person_xy: np.ndarray,
                person_velocity: np.ndarray, belief: np.ndarray, latest: np.ndarray
                ) -> np.ndarray:
-        """The viewpoint (x, y, z, yaw_deg) to fly to.  ``poses``: every team drone's
-        (x, y, yaw in radians); the people (n, 2) with their global beliefs (n, G) and
-        this drone's latest classifier outputs (n, G)."""
+        """The viewpoint (x, y, z, yaw_deg) to fly to.  ``poses``: (x, y, yaw in radians)
+        of this drone and of the team drones it knows to be flying (on the mesh: those
+        with a fresh pose); the people (n, 2) with their global beliefs (n, G) and this
+        drone's latest classifier outputs (n, G)."""
         if self.policy == "hover":
             return self.hover.copy()
-        # the policy module loads torch (seconds): only a drone that decides needs it
-        from .greedy import GREEDY_STANDOFF_M, greedy_viewpoints
-        from .policy import STEP_S, encode_observation, recommend_viewpoint
-        me = self.team.index(self.drone_id)
-        all_poses = np.stack([np.asarray(poses[d], dtype=float) for d in self.team])
+        if self.drone_id not in poses:
+            raise ValueError(f"{self.drone_id}: its own pose is needed to choose a viewpoint")
+        flying = [d for d in self.team if d in poses]
+        me = flying.index(self.drone_id)
+        all_poses = np.stack([np.asarray(poses[d], dtype=float) for d in flying])
         if self.policy == "greedy":
             views, found = greedy_viewpoints(
                 all_poses, person_xy, person_velocity,
@@ -107,7 +119,8 @@ class ViewpointChooser:
             view = views[me]
         else:
             others = np.delete(all_poses, me, axis=0)
-            obs = encode_observation(person_xy, person_velocity, belief, latest,
-                                     all_poses[me], other_drone_poses=others)
-            view = recommend_viewpoint(self.network, obs, all_poses[me])
+            network_policy = self._network_policy
+            obs = network_policy.encode_observation(person_xy, person_velocity, belief, latest,
+                                                    all_poses[me], other_drone_poses=others)
+            view = network_policy.recommend_viewpoint(self.network, obs, all_poses[me])
         return np.array([view[0], view[1], self.height, np.degrees(view[2])])

@@ -27,6 +27,9 @@ sensor      c     camera_id           str
 \           b     boxes               bin, n x 4 x <f8
 \           D     feature length D    int (an empty array could not imply it)
 \           x     features            bin, n x D x <f4
+\           G     class count G       int
+\           cp    class_probs         bin, n x G x <f8
+\           co    class_observed      bin, n x |b1
 truth       f     frame               int
 \           t     time                float64
 \           i     ids                 bin, m x <i8
@@ -44,6 +47,8 @@ estimates   s     sender              str
 \           x     x                   bin, n x 7 x <f8
 \           P     P                   bin, n x 28 x <f8 (row-major upper triangle)
 \           m     measured            bin, n x |b1 (bytes 0 or 1)
+\           G     class count G       int (0: the sender does not classify)
+\           b     beliefs             bin, n x G x <f8
 control     e     event               str, ``"start"`` or ``"end"``
 \           n     frames              int
 \           r     seed                int
@@ -82,6 +87,10 @@ from protocol.fields import (
 from protocol.messages import STATE_DIM
 from protocol.wire import MAX_MESSAGE_BYTES, Blob, Dim, Layout, Scalar, WireReader
 
+PROBABILITY_ATOL = 1e-9
+"""Allowed deviation of a probability row's sum from 1: float64 rounding of a softmax
+is far below it."""
+
 ROTATION_ATOL = 1e-6
 """Allowed deviation of R^T R from the identity: far above float64 rounding of a
 rotation built from angles, far below anything that is not a rotation."""
@@ -111,9 +120,25 @@ class SensorMessage(WireModel):
     """Noisy foot-point depth in metres; noise may make it negative."""
     features: Annotated[np.ndarray, Array(np.float32, ("n", "D"))]
     """Appearance features of each detection."""
+    class_probs: Annotated[np.ndarray, Array(np.float64, ("n", "G"), non_negative=True)]
+    """The logo classifier's output for each detection (issue 7), uniform where it saw
+    no logo; every row a probability vector with no zero (conflation could never undo
+    a zero)."""
+    class_observed: Annotated[np.ndarray, Array(np.bool_, ("n",))]
+    """Whether the classifier saw the detection's logo (its row is evidence)."""
 
     def __len__(self) -> int:
         return int(self.depth.shape[0])
+
+    @field_validator("class_probs")
+    @classmethod
+    def _check_class_probs(cls, probs: np.ndarray) -> np.ndarray:
+        if len(probs) and probs.shape[1] < 2:
+            raise ValueError(f"class_probs: need at least 2 classes, got {probs.shape[1]}")
+        if (probs <= 0).any() or not np.allclose(probs.sum(axis=1), 1.0, rtol=0,
+                                                 atol=PROBABILITY_ATOL):
+            raise ValueError("class_probs: every row must be positive and sum to 1")
+        return probs
 
     @field_validator("rotation")
     @classmethod
@@ -165,6 +190,9 @@ class EstimatesMessage(WireModel):
     measured: Annotated[np.ndarray, Array(np.bool_, ("n",))]
     """Whether the agent's own detections updated the tracker lately (only those count
     in the network's ground-plane tracks, see ``services.evaluator.network_tracks``)."""
+    beliefs: Annotated[np.ndarray, Array(np.float64, ("n", "G"), non_negative=True)]
+    """A classifying agent's global class belief of each tracker (issue 7: what TC and
+    P score); (n, 0) from an agent that does not classify."""
 
     def __len__(self) -> int:
         return int(self.ids.shape[0])
@@ -239,6 +267,9 @@ _SENSOR = Layout(
     Blob("b", "boxes"),
     Dim("D", "D"),
     Blob("x", "features"),
+    Dim("G", "G"),
+    Blob("cp", "class_probs"),
+    Blob("co", "class_observed"),
 )
 _TRUTH = Layout(
     TruthMessage,
@@ -264,6 +295,8 @@ _ESTIMATES = Layout(
     Blob("x", "x"),
     Blob("P", "P"),
     Blob("m", "measured"),
+    Dim("G", "G"),
+    Blob("b", "beliefs"),
 )
 _CONTROL = Layout(
     ControlMessage,

@@ -11,6 +11,8 @@ key                                    what
 ``ommatidia/<site>/agents/<id>``       liveliness token and status queryable per agent
 ``ommatidia/<site>/pose/<drone>``      where a drone is (every agent: the graph)
 ``ommatidia/<site>/viewpoint/<drone>`` the next viewpoint recommended to a drone
+``ommatidia/<site>/belief/<cam>``      a classifying camera's own class evidence (its
+                                       peers: the other drones, or its ring neighbours)
 =====================================  ===============================================
 
 Agents subscribe to concrete keys only (their own sensor, their neighbours' tracks, each
@@ -68,6 +70,10 @@ def pose(site: str, drone: str) -> str:
 
 def viewpoint(site: str, drone: str) -> str:
     return _key(site, "viewpoint", _checked(drone, "drone id"))
+
+
+def belief(site: str, camera: str) -> str:
+    return _key(site, "belief", _checked(camera, "camera id"))
 
 
 def all_estimates(site: str) -> str:

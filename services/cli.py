@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from drone_agent.beliefs import CLASSIFIED_THRESHOLD
-from drone_agent.viewpoints import POLICIES, PolicyError
+from drone_agent.viewpoints import POLICIES, PolicyError, ViewpointChooser
 from sim_bridge.site import SiteError, load_site
 
 from .mesh import MeshError
@@ -117,8 +117,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     rec = run_scene(site, args.mode, args.seed, args.frames,
                     progress=None if args.quiet else Progress(label), drones=args.drones,
                     policy=args.policy, weights=args.weights,
-                    freeze_at=CLASSIFIED_THRESHOLD if args.freeze_beliefs else None,
-                    static_baseline=args.static_baseline)
+                    freeze_at=_freeze_at(args), static_baseline=args.static_baseline)
     return emit(rec, args, label)
 
 
@@ -133,9 +132,20 @@ def cmd_router(args: argparse.Namespace) -> int:
     return run_router(args.listen, args.config)
 
 
+def _mesh_site(args: argparse.Namespace):
+    """The scene's site, or its static baseline (:meth:`Site.static_baseline`) with
+    ``--static-baseline``."""
+    site = load_site(args.scene)
+    return site.static_baseline() if args.static_baseline else site
+
+
+def _freeze_at(args: argparse.Namespace) -> float | None:
+    return CLASSIFIED_THRESHOLD if args.freeze_beliefs else None
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     from sim_bridge.publisher import MavlinkSettings, run_sim
-    site = load_site(args.scene)
+    site = _mesh_site(args)
     mavlink = None if args.no_drones or not site.drones else MavlinkSettings(
         args.autopilot, args.mavlink_base_port, args.mavlink_host)
     return run_sim(site, args.seed, args.frames, _settings(args, site), args.wait_agents,
@@ -144,9 +154,14 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 def cmd_camera(args: argparse.Namespace) -> int:
     from camera_agent.agent import CameraAgent
-    site = load_site(args.scene)
+    from drone_agent.sharing import SharedBeliefs
+    site = _mesh_site(args)
+    # in the static baseline every camera classifies and shares with its ring neighbours
+    shared = SharedBeliefs(args.id, site.classifier_params().classes,
+                           site.neighbours_of(args.id), _freeze_at(args)) \
+        if args.static_baseline and args.id in {c.id for c in site.cameras} else None
     agent = CameraAgent(site, args.id, _settings(args, site), args.deadline_ms,
-                        args.realtime, args.max_age_ms)
+                        args.realtime, args.max_age_ms, shared=shared)
     return agent.run()
 
 
@@ -163,7 +178,8 @@ def cmd_drone(args: argparse.Namespace) -> int:
     settings = None if viewpoint is not None else _settings(args, site)
     try:
         return run_drone(site, args.id, args.mavlink, settings, viewpoint, args.on_exit,
-                         rule=args.viewpoints == "rule", deadline_ms=args.deadline_ms,
+                         viewpoints=args.viewpoints, policy=args.policy, weights=args.weights,
+                         freeze_at=_freeze_at(args), deadline_ms=args.deadline_ms,
                          health_timeout_s=args.health_timeout)
     except DroneError as err:
         print(f"ommatidia: {err}", file=sys.stderr)
@@ -172,9 +188,10 @@ def cmd_drone(args: argparse.Namespace) -> int:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from .evaluate import MeshEvaluator
-    site = load_site(args.scene)
+    site = _mesh_site(args)
     evaluator = MeshEvaluator(site, _settings(args, site),
-                              None if args.quiet else Progress(f"{site.name} mesh"))
+                              None if args.quiet else Progress(f"{site.name} mesh"),
+                              "static" if args.static_baseline else args.policy)
     rec = evaluator.run(idle_timeout_s=args.idle_timeout)
     return emit(rec, args, f"{site.name} mesh seed {rec.seed}")
 
@@ -185,11 +202,21 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def cmd_up(args: argparse.Namespace) -> int:
-    from .up import up
+    from .up import Perception, up
     site = load_site(args.scene)
     _check_drones(site, args.drones)
+    if args.static_baseline:
+        if args.drones:
+            raise SiteError("--static-baseline flies no drones: leave out --drones")
+        site = site.static_baseline()
+    if args.drones and args.policy != "hover":
+        # a bad policy or weights file is an error now, not in a drone agent mid-run
+        ViewpointChooser(site, site.drones[0].id, [site.drones[0].id], args.policy,
+                         args.weights)
+    perception = Perception(args.policy, args.weights, args.freeze_beliefs,
+                            args.static_baseline)
     return up(site, args.scene, args.seed, args.frames, args.json, args.out,
-              args.deadline_ms, args.port, args.drones)
+              args.deadline_ms, args.port, args.drones, perception)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -255,6 +282,24 @@ def build_parser() -> argparse.ArgumentParser:
         prog="ommatidia",
         description="Hybrid camera networks: distributed multi-target tracking.")
     sub = parser.add_subparsers(dest="command")
+    def policy_flags(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--policy", choices=POLICIES, default="greedy",
+                       help="where the drones fly: hover over the scene centre, the greedy "
+                            "baseline (default) or the learned policy (with --weights)")
+        p.add_argument("--weights", metavar="PATH", default=None,
+                       help="the learned policy's weights (from `ommatidia train-policy`)")
+        freeze_flag(p)
+
+    def freeze_flag(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--freeze-beliefs", action="store_true",
+                       help="stop fusing a camera's observations of a person once its belief "
+                            "passes 0.95 (default: keep updating, eq. 10)")
+
+    def baseline_flag(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--static-baseline", action="store_true",
+                       help="the paper's static baseline (SC): the site's cameras and its "
+                            "baseline cameras in a ring, all classifying, no drones")
+
     run = sub.add_parser("run", help="run the whole pipeline in one process and score it")
     run.add_argument("scene", nargs="?", default=DEFAULT_SCENE,
                      help=f"built-in scene name or site file (default {DEFAULT_SCENE})")
@@ -272,17 +317,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--drones", type=_non_negative, default=0, metavar="N",
                      help="fly the site's first N drones (in-process) as mobile cameras "
                           "that classify the people's logos")
-    run.add_argument("--policy", choices=POLICIES, default="greedy",
-                     help="where the drones fly: hover over the scene centre, the greedy "
-                          "baseline (default) or the learned policy (with --weights)")
-    run.add_argument("--weights", metavar="PATH", default=None,
-                     help="the learned policy's weights (from `ommatidia train-policy`)")
-    run.add_argument("--freeze-beliefs", action="store_true",
-                     help="stop fusing a drone's observations of a person once its belief "
-                          "passes 0.95 (default: keep updating, eq. 10)")
-    run.add_argument("--static-baseline", action="store_true",
-                     help="the paper's static baseline (SC): the site's cameras and its "
-                          "baseline cameras in a ring, all classifying, no drones")
+    policy_flags(run)
+    baseline_flag(run)
     run.set_defaults(func=cmd_run)
 
     def mesh_flags(p: argparse.ArgumentParser) -> None:
@@ -321,6 +357,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "site's [flight] autopilot)")
     sim.add_argument("--no-drones", action="store_true",
                      help="static cameras only: serve no autopilots")
+    baseline_flag(sim)
     mesh_flags(sim)
     sim.set_defaults(func=cmd_sim)
 
@@ -333,6 +370,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="fuse the latest neighbour data instead of waiting per frame")
     camera.add_argument("--max-age-ms", type=float, default=500.0,
                         help="real time: oldest neighbour data still fused")
+    baseline_flag(camera)
+    freeze_flag(camera)
     mesh_flags(camera)
     camera.set_defaults(func=cmd_camera)
 
@@ -346,9 +385,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="fly to this viewpoint (site frame, m; Z above ground; YAW "
                             "degrees) without the mesh, exit 0 once within 0.5 m / 5 deg")
     drone.add_argument("--on-exit", choices=("land", "hold"), default="land")
-    drone.add_argument("--viewpoints", choices=("rule", "mesh"), default="rule",
-                       help="rule: hover over the scene centre; mesh: follow the "
+    drone.add_argument("--viewpoints", choices=("own", "mesh"), default="own",
+                       help="own: chosen on board by --policy (default); mesh: follow the "
                             "viewpoints published for this drone (hold without them)")
+    policy_flags(drone)
     drone.add_argument("--deadline-ms", type=float, default=100.0,
                        help="frame-synchronous wait for neighbours' messages")
     drone.add_argument("--health-timeout", type=float, default=120.0, metavar="S",
@@ -364,6 +404,9 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--idle-timeout", type=float, default=120.0, metavar="S",
                           help="score what arrived if nothing new comes for this long")
     evaluate.add_argument("--quiet", action="store_true")
+    evaluate.add_argument("--policy", choices=POLICIES, default="greedy",
+                          help="what the drones fly, for the JSON's classification label")
+    baseline_flag(evaluate)
     mesh_flags(evaluate)
     evaluate.set_defaults(func=cmd_evaluate)
 
@@ -387,6 +430,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="cameras' wait for neighbours per frame; longer than an agent's "
                           "default so that a simulation over processes is exactly "
                           "reproducible even on a loaded machine")
+    policy_flags(upp)
+    baseline_flag(upp)
     upp.set_defaults(func=cmd_up)
 
     bench = sub.add_parser("bench", help="per-module times next to the paper's, message sizes")

@@ -6,6 +6,11 @@ sequence runs, and at the end scores every frame and writes the same metrics and
 as `ommatidia run` (the same :class:`services.evaluator.Evaluator` does the scoring).
 Scoring waits for the end so that the evaluator takes no CPU from the agents while they
 run.  A camera that never reports a frame counts as reporting nobody.
+
+Classification (issue 7): the classifying agents' estimates carry each tracker's
+belief; the evaluator scores TC / P and the time to classify everybody on them exactly as
+`ommatidia run` does (:class:`services.classification.ClassificationAccumulator`): the
+drones that reported, or every camera of the static baseline.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from protocol import (ProtocolError, decode_control, decode_estimates, decode_tr
 from sim_bridge.publisher import EVALUATOR_ID
 from sim_bridge.site import Site
 
+from .classification import ClassificationAccumulator
 from .evaluator import Evaluator
 from .mesh import MeshSettings, Stop, open_session, say
 from .pipeline import RunRecord
@@ -41,12 +47,17 @@ def _empty() -> TrackEstimates:
 
 
 class MeshEvaluator:
-    def __init__(self, site: Site, settings: MeshSettings, progress=None):
+    def __init__(self, site: Site, settings: MeshSettings, progress=None,
+                 policy: str = "greedy"):
+        """``policy``: what the drones fly ("static" for the static baseline), the label
+        of the JSON's classification."""
         self.site, self.settings, self.progress = site, settings, progress
         self.cameras = [c.id for c in site.cameras]
         self.drones = [d.id for d in site.drones]
         self.models = site.camera_models()
         self.evaluator = Evaluator(site, self.cameras)
+        self.policy = policy
+        self.classification: ClassificationAccumulator | None = None
         self.truth: dict[int, object] = {}
         self.reports: dict[int, dict[str, bytes]] = defaultdict(dict)  # undecoded
         self.cycle_ms: list[float] = []
@@ -121,21 +132,44 @@ class MeshEvaluator:
         return (len(self.complete) >= self.frames
                 or time.monotonic() - self.ended_at > END_GRACE_S)
 
-    def _report(self, data: bytes | None) -> TrackEstimates:
+    def _report(self, data: bytes | None) -> tuple[TrackEstimates, np.ndarray]:
+        """A report's estimates and beliefs (n, G) ((0, 0) for a missing report)."""
         msg = self._guard("estimates", decode_estimates, data) if data is not None else None
         if msg is None:
-            return _empty()
+            return _empty(), np.zeros((0, 0))
         self.cycle_ms.append(msg.cycle_ms)
-        return _estimates(msg)
+        return _estimates(msg), msg.beliefs
+
+    def _classifiers(self) -> list[str]:
+        """Who classified: every camera of the static baseline, else the drones that
+        reported a frame."""
+        if self.policy == "static":
+            return self.cameras
+        return [d for d in self.drones if any(d in r for r in self.reports.values())]
 
     def _score(self) -> None:
+        classifiers = self._classifiers()
+        classes = self.site.classifier_params().classes
+        if classifiers:
+            self.classification = ClassificationAccumulator(classifiers)
         for k in sorted(self.truth):
             reports = self.reports.get(k, {})
-            est = {c: self._report(reports.get(c)) for c in self.cameras}
+            decoded = {c: self._report(reports.get(c)) for c in self.cameras}
             # Drones that flew this frame join the network's ground-plane tracks, as in
             # `ommatidia run --drones` (the image plane is the static cameras').
-            est.update({d: self._report(reports[d]) for d in self.drones if d in reports})
+            decoded.update({d: self._report(reports[d]) for d in self.drones if d in reports})
+            est = {c: e for c, (e, _) in decoded.items()}
             self.evaluator.add(k, self.truth[k], self.models, est)
+            if self.classification is None:
+                continue
+            views = {}
+            for c in classifiers:
+                e, beliefs = decoded.get(c, (_empty(), np.zeros((0, 0))))
+                if beliefs.shape != (len(e.ids), classes):  # missing, or not classifying
+                    e, beliefs = _empty(), np.zeros((0, classes))
+                views[c] = (e.x[:, :2], beliefs)
+            truth = self.truth[k]
+            self.classification.add(truth.time, truth.positions[:, :2], truth.classes, views)
 
     def run(self, stop: Stop | None = None, idle_timeout_s: float | None = None) -> RunRecord:
         stop = stop or Stop()
@@ -185,6 +219,8 @@ class MeshEvaluator:
                         {"bytes_per_tracker": self.track_bytes / max(self.track_count, 1)},
                         ev.camera_boxes, ev.truth_boxes, ev.network_rows, ev.truth_rows,
                         interrupted=interrupted)
+        if self.classification is not None:
+            rec.classification = self.classification.score() | {"policy": self.policy}
         reported = {d: sum(d in r for r in self.reports.values()) for d in self.drones}
         if any(reported.values()):
             # the drones' own flight figures stay with their agents; here, how many

@@ -5,7 +5,9 @@ the simulator, each as its own `ommatidia` process, waits for the evaluator's me
 and shuts everything down: also on Ctrl-C, and at once when any child dies (no orphans;
 non-zero exit naming the child).  With ``drones`` the simulator also serves the drones'
 autopilots (ArduPilot style, on free loopback ports) and a drone agent per flying drone
-flies its vehicle over MAVLink and tracks on the mesh.
+flies its vehicle over MAVLink, tracks, classifies and chooses its viewpoints on the
+mesh (:class:`Perception`: the policy, its weights, the belief rule); with the static
+baseline every camera of it classifies.
 """
 
 from __future__ import annotations
@@ -23,6 +25,27 @@ from sim_bridge.site import Site
 from .mesh import say
 
 STARTUP_S = 20.0
+
+
+@dataclass(frozen=True)
+class Perception:
+    """How the run classifies (issue 7): the drones' ``policy`` and ``weights``, whether
+    beliefs freeze at 0.95, or the ``static_baseline`` instead of drones."""
+
+    policy: str = "greedy"
+    weights: str | None = None
+    freeze_beliefs: bool = False
+    static_baseline: bool = False
+
+    def drone_args(self) -> list[str]:
+        return (["--policy", self.policy] + (["--weights", self.weights] if self.weights else [])
+                + self.freeze_args())
+
+    def freeze_args(self) -> list[str]:
+        return ["--freeze-beliefs"] if self.freeze_beliefs else []
+
+    def baseline_args(self) -> list[str]:
+        return ["--static-baseline"] if self.static_baseline else []
 
 
 def free_port() -> int:
@@ -114,7 +137,7 @@ class LocalMesh:
 
 def up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | None,
        out_dir: str | None, deadline_ms: float, port: int | None = None,
-       drones: int = 0) -> int:
+       drones: int = 0, perception: Perception = Perception()) -> int:
     """Run everything; the evaluator's exit code, or the first failing child's."""
     mesh = LocalMesh(port)
     interrupted = False
@@ -123,15 +146,17 @@ def up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | N
         if router is None:
             say(f"up: the router did not come up on {mesh.endpoint}")
             return 1
-        eval_args = ["evaluate", scene, "--idle-timeout", "60"]
+        eval_args = ["evaluate", scene, "--idle-timeout", "60", "--policy",
+                     perception.policy, *perception.baseline_args()]
         if json_path:
             eval_args += ["--json", json_path]
         if out_dir:
             eval_args += ["--out", out_dir]
         evaluator = mesh.start("evaluator", *eval_args, stdout=None, stderr=None)
         for cam in site.cameras:
-            mesh.start(cam.id, "camera", scene, "--id", cam.id, "--deadline-ms", str(deadline_ms))
-        sim_args = ["sim", scene, "--seed", str(seed)]
+            mesh.start(cam.id, "camera", scene, "--id", cam.id, "--deadline-ms", str(deadline_ms),
+                       *perception.baseline_args(), *perception.freeze_args())
+        sim_args = ["sim", scene, "--seed", str(seed), *perception.baseline_args()]
         if frames:
             sim_args += ["--frames", str(frames)]
         if drones:
@@ -139,7 +164,8 @@ def up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | N
             sim_args += ["--autopilot", "ardupilot", "--mavlink-base-port", str(base)]
             for i, drone in enumerate(site.drones[:drones]):
                 mesh.start(drone.id, "drone", scene, "--id", drone.id, "--mavlink",
-                           f"tcp:127.0.0.1:{base + 10 * i}", "--deadline-ms", str(deadline_ms))
+                           f"tcp:127.0.0.1:{base + 10 * i}", "--deadline-ms", str(deadline_ms),
+                           *perception.drone_args())
         else:
             sim_args += ["--no-drones"]
         mesh.start("sim", *sim_args)

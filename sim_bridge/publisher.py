@@ -43,7 +43,8 @@ def sensor_message(frame) -> SensorMessage:
     return SensorMessage(camera_id=frame.camera_id, frame=frame.frame, time=frame.time,
                          focal=cam.focal, cx=cam.cx, cy=cam.cy, width=cam.width,
                          height=cam.height, rotation=cam.rotation, position=cam.position,
-                         boxes=frame.boxes, depth=frame.depth, features=frame.features)
+                         boxes=frame.boxes, depth=frame.depth, features=frame.features,
+                         class_probs=frame.class_probs, class_observed=frame.class_observed)
 
 
 def truth_message(truth) -> TruthMessage:

@@ -75,6 +75,27 @@ def test_up_reproduces_run_exactly(tmp_path):
     assert a["tracking"] == b["tracking"]
 
 
+def test_up_static_baseline_reproduces_run_with_its_classification(tmp_path):
+    # five camera processes classify and swap beliefs with their ring neighbours over the
+    # router; frame-synchronous, they score what the in-process run scores, to the bit
+    flags = ["street-busy", "--static-baseline", "--frames", "40"]
+    mesh = subprocess.run([sys.executable, "-m", "services.cli", "up", *flags, "--json",
+                           str(tmp_path / "up.json")], capture_output=True, text=True,
+                          timeout=240)
+    assert mesh.returncode == 0, mesh.stderr[-3000:]
+    assert "5 camera agents" in mesh.stderr
+    local = subprocess.run([sys.executable, "-m", "services.cli", "run", *flags, "--json",
+                            str(tmp_path / "run.json"), "--plot", "none", "--quiet"],
+                           capture_output=True, text=True, timeout=240)
+    assert local.returncode == 0, local.stderr
+    a = json.loads((tmp_path / "up.json").read_text())
+    b = json.loads((tmp_path / "run.json").read_text())
+    assert a["tracking"] == b["tracking"]
+    assert a["classification"] == b["classification"]
+    assert a["classification"]["policy"] == "static"
+    assert a["classification"]["tc"] > 0  # some fronts are seen within 10 s
+
+
 def test_up_flies_drones_that_join_the_tracking(tmp_path):
     # the simulator serves both drones' autopilots; two `ommatidia drone` processes take
     # off and track on the mesh while the sequence runs (no faster than real time)
@@ -89,6 +110,10 @@ def test_up_flies_drones_that_join_the_tracking(tmp_path):
     reported = record["drones"]["frames_reported"]
     assert set(reported) == {"drone1", "drone2"} and min(reported.values()) > 0
     assert record["tracking"]["ground_plane"]["mota"] > 50.0
+    # they classify on board (greedy by default) and the evaluator scores their beliefs
+    c = record["classification"]
+    assert c["policy"] == "greedy" and set(c["per_camera"]) == {"drone1", "drone2"}
+    assert 0 <= c["p"] <= c["tc"] <= 100
 
 
 def test_agents_hear_only_their_neighbours_and_survive_bad_bytes(router):
@@ -114,6 +139,38 @@ def test_agents_hear_only_their_neighbours_and_survive_bad_bytes(router):
         assert info["received"] == {"cam2": 1}
         assert info["dropped"] == 2
         assert cam1.poll() is None  # still running
+    finally:
+        stop(cam1)
+    assert cam1.returncode == 0, cam1.stderr.read()
+
+
+def test_a_classifying_camera_takes_evidence_only_from_its_ring_neighbours(router):
+    import numpy as np
+    from protocol import BeliefMessage, encode_belief
+
+    # in street-sparse's static baseline cam1's ring neighbours are cam4 and cam2
+    cam1 = ommatidia("camera", "street-sparse", "--id", "cam1", "--static-baseline",
+                     "--connect", router)
+    try:
+        wait_alive(router, "street-sparse", ["cam1"])
+        session = open_session(MeshSettings(connect=(router,)))
+
+        def belief(sender):
+            return encode_belief(BeliefMessage(sender=sender, frame=0, ids=[7],
+                                               log_evidence=np.zeros((1, 6))))
+        try:
+            for sender in ("cam2", "cam3", "cam4"):
+                session.put(keys.belief("street-sparse", sender), belief(sender))
+            session.put(keys.belief("street-sparse", "cam2"), belief("cam4"))  # spoofed
+            session.put(keys.belief("street-sparse", "cam4"), b"\x93garbage")
+            time.sleep(1.0)
+            rows = agent_status(session, "street-sparse", 2.0)
+        finally:
+            session.close()
+        info = next(r for r in rows if r["id"] == "cam1")
+        assert info["beliefs_received"] == {"cam2": 1, "cam4": 1}  # never cam3's key
+        assert info["dropped"] == 2
+        assert cam1.poll() is None
     finally:
         stop(cam1)
     assert cam1.returncode == 0, cam1.stderr.read()

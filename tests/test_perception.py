@@ -93,7 +93,7 @@ def test_drones_hold_the_same_global_belief_to_the_bit(monkeypatch):
 
     monkeypatch.setattr(pipeline, "InProcessPerception", Watched)
     run_scene(SITE, "collaborative", 2, 40, drones=2)
-    beliefs = made[0].beliefs
+    beliefs = {d: shared.table for d, shared in made[0].beliefs.items()}
     ids = np.union1d(beliefs["drone1"].own_evidence()[0], beliefs["drone2"].own_evidence()[0])
     assert len(ids) > 0
     assert np.array_equal(beliefs["drone1"].belief(ids), beliefs["drone2"].belief(ids))

@@ -218,7 +218,7 @@ def _bad_matrices():
         ({"frame": 1.5}, "frame: expected an integer"),
         ({"stamp": float("nan")}, "stamp: expected a finite number"),
         ({"sender": ""}, "non-empty string"),
-        ({"schema_version": 1}, r"unsupported schema version 1 \(this build speaks 4\)"),
+        ({"schema_version": 1}, r"unsupported schema version 1 \(this build speaks 5\)"),
     ],
 )
 def test_construction_rejects_invalid_fields(change, match):
@@ -251,7 +251,7 @@ def test_wrong_version_is_rejected_first():
     wire["v"] = 1
     del wire["p"]  # the version must be reported, not the missing field
     del wire["k"]  # nor the missing kind, which version 1 did not have
-    with pytest.raises(ProtocolError, match=r"^unsupported schema version 1 \(this build speaks 4\)$"):
+    with pytest.raises(ProtocolError, match=r"^unsupported schema version 1 \(this build speaks 5\)$"):
         decode(pack(wire))
 
 

@@ -47,6 +47,7 @@ def make_sensor(n: int, dim: int = 8, seed: int = 0) -> SensorMessage:
         width=640, height=480, rotation=rotation_z(0.3) @ rotation_z(1 / 3),
         position=[1 / 3, -2.0, 4.5], boxes=boxes, depth=rng.normal(10, 3, size=n),
         features=rng.normal(size=(n, dim)).astype(np.float32),
+        class_probs=rng.dirichlet(np.ones(6), size=n), class_observed=rng.random(n) < 0.5,
     )
 
 
@@ -69,7 +70,7 @@ def make_estimates(n: int, seed: int = 2) -> EstimatesMessage:
     return EstimatesMessage(
         sender="cam2", frame=17, cycle_ms=3.25, ids=np.arange(n) + 100,
         global_ids=rng.integers(0, 1 << 40, size=n), x=rng.normal(size=(n, STATE_DIM)),
-        P=covariance, measured=rng.random(n) < 0.5,
+        P=covariance, measured=rng.random(n) < 0.5, beliefs=rng.dirichlet(np.ones(6), size=n),
     )
 
 
@@ -183,6 +184,11 @@ def test_decoded_arrays_do_not_alias_the_input_buffer():
         (make_sensor, {"time": float("inf")}, "time: expected a finite number"),
         (make_sensor, {"camera_id": ""}, "camera_id: expected a non-empty string"),
         (make_sensor, {"frame": 2.0}, "frame: expected an integer"),
+        (make_sensor, {"class_probs": np.full((3, 6), 0.2)}, "class_probs: every row must be "
+                                                             "positive and sum to 1"),
+        (make_sensor, {"class_probs": np.eye(3, 6)}, "class_probs: every row must be positive"),
+        (make_sensor, {"class_probs": np.ones((3, 1))}, "class_probs: need at least 2 classes"),
+        (make_sensor, {"class_observed": [True]}, "class_observed: expected 3 rows"),
         (make_truth, {"ids": [1, 1, 2]}, "ids: person ids must be unique"),
         (make_truth, {"positions": np.zeros((3, 2))}, r"positions: expected shape \(m, 3\)"),
         (make_truth, {"velocities": np.zeros((2, 2))}, "velocities: expected 3 rows"),
@@ -195,6 +201,8 @@ def test_decoded_arrays_do_not_alias_the_input_buffer():
         (make_estimates, {"cycle_ms": -1.0}, "cycle_ms: expected >= 0"),
         (make_estimates, {"measured": [1, 0, 1]}, "measured: expected booleans"),
         (make_estimates, {"measured": [True]}, "measured: expected 3 rows"),
+        (make_estimates, {"beliefs": np.zeros((2, 6))}, "beliefs: expected 3 rows"),
+        (make_estimates, {"beliefs": -np.ones((3, 6))}, "beliefs: expected values >= 0"),
     ],
 )
 def test_construction_rejects_invalid_fields(make, change, match):
