@@ -372,11 +372,19 @@ def load_policy(path: str | Path) -> ViewpointPolicy:
 
 
 def policy_inference_ms(persons: int = 15, drones: int = 2, repeats: int = 200,
-                        policy: ViewpointPolicy | None = None, seed: int = 0) -> float:
+                        policy: ViewpointPolicy | None = None, seed: int = 0,
+                        backend: str = "numpy") -> float:
     """Median wall time of one decision (encode + network + viewpoint), in ms, on one
-    CPU thread; ``drones`` counts this one, the others become set elements."""
+    CPU thread; ``drones`` counts this one, the others become set elements.
+    ``backend``: "numpy" (:class:`drone_agent.actor_numpy.NumpyActor`, what a drone
+    runs) or "torch" (this module's network)."""
+    from .actor_numpy import NumpyActor  # it imports this module
+
     rng = np.random.default_rng(seed)
     policy = (policy or ViewpointPolicy()).eval()
+    if backend not in ("numpy", "torch"):
+        raise ValueError(f"backend must be numpy or torch, got {backend!r}")
+    actor = NumpyActor(policy)
     g = 6
     belief = rng.dirichlet(np.ones(g), size=persons)
     pose = np.array([0.0, 0.0, 0.3])
@@ -390,7 +398,11 @@ def policy_inference_ms(persons: int = 15, drones: int = 2, repeats: int = 200,
         times = []
         for _ in range(repeats):
             start = time.perf_counter()
-            recommend_viewpoint(policy, encode_observation(**inputs), pose)
+            obs = encode_observation(**inputs)
+            if backend == "numpy":
+                actor.recommend_viewpoint(obs, pose)
+            else:
+                recommend_viewpoint(policy, obs, pose)
             times.append(time.perf_counter() - start)
     finally:
         torch.set_num_threads(threads)

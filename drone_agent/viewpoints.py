@@ -73,16 +73,18 @@ class ViewpointChooser:
         self.drone_id, self.team, self.policy = drone_id, sorted(team), policy
         self.height = {d.id: d.start[2] for d in site.drones}[drone_id]
         self.hover = centre_viewpoints(site, sorted(team))[drone_id]
-        self.network = None
+        self.actor = None
         if policy == "learned":
             # drone_agent.policy loads torch (seconds): only a drone that needs it waits
             from . import policy as network_policy
+            from .actor_numpy import NumpyActor
             self._network_policy = network_policy
             if weights is None:
                 raise PolicyError("the learned policy needs its weights file (written by "
                                   "`ommatidia train-policy`)")
             try:
-                self.network = network_policy.load_policy(weights)
+                # decisions run the numpy actor: the same numbers, a fraction of the time
+                self.actor = NumpyActor(network_policy.load_policy(weights))
             except FileNotFoundError:
                 raise PolicyError(f"policy weights {weights}: no such file") from None
             except Exception as err:  # noqa: BLE001 - torch raises many kinds for a bad file
@@ -122,5 +124,5 @@ class ViewpointChooser:
             network_policy = self._network_policy
             obs = network_policy.encode_observation(person_xy, person_velocity, belief, latest,
                                                     all_poses[me], other_drone_poses=others)
-            view = network_policy.recommend_viewpoint(self.network, obs, all_poses[me])
+            view = self.actor.recommend_viewpoint(obs, all_poses[me])
         return np.array([view[0], view[1], self.height, np.degrees(view[2])])

@@ -222,8 +222,10 @@ def cmd_up(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.policy:
         from drone_agent.policy import policy_inference_ms
+        ms = {b: policy_inference_ms(backend=b) for b in ("numpy", "torch")}
         print(f"viewpoint policy, one decision (encode + network + viewpoint), one CPU "
-              f"thread: median {policy_inference_ms():.3f} ms for 15 persons and 2 drones "
+              f"thread, 15 persons and 2 drones: median {ms['numpy']:.3f} ms with the numpy "
+              f"actor a drone runs, {ms['torch']:.3f} ms with torch in the same run "
               f"(paper: 5 ms)")
         return 0
     if args.mpc:

@@ -175,7 +175,8 @@ def test_load_policy_round_trip(tmp_path, policy):
 
 def test_inference_time():
     ms = policy_inference_ms(persons=15, drones=2, repeats=100)
-    print(f"\none decision (encode + network + viewpoint), 15 persons + 1 other drone, "
+    print(f"\none decision (encode + numpy actor + viewpoint), 15 persons + 1 other drone, "
           f"1 thread: {ms:.3f} ms")
+    assert policy_inference_ms(persons=3, drones=1, repeats=3, backend="torch") < 20.0
     # Loose: the test machine is shared; the aim (< 1 ms) is reported, not asserted.
     assert ms < 20.0
