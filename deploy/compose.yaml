@@ -71,7 +71,8 @@ services:
 
   # Each drone agent connects to its autopilot (here the simulator's; on a real drone,
   # e.g. --mavlink /dev/ttyAMA0,921600 to the flight controller), waits until it is
-  # healthy, takes off and hovers over the scene centre while it tracks on the mesh.
+  # healthy, takes off, tracks and classifies on the mesh and flies where its viewpoint
+  # policy sends it (--policy, default greedy; --policy hover for the centre-hover rule).
   drone1:
     <<: *agent
     command: ["drone", "street-busy", "--id", "drone1", "--mavlink", "tcp:sim:5760"]
