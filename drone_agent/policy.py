@@ -4,7 +4,8 @@ What one drone sees is a *set*: one element per tracked person, plus one per oth
 Each element is split, as in the paper, into a physical part o^p (where it is and how it
 moves, in this drone's frame) and a class part o^c (what is known about its logo):
 
-    o^p = [x / 10 m, y / 10 m, cos(rel. heading), sin(rel. heading), vx, vy (m/s), is_drone]
+    o^p = [x / 10 m, y / 10 m, cos(rel. heading), sin(rel. heading), vx, vy (m/s), is_drone,
+           claims_first]
     o^c = [global information, local information, classified]
 
 * "information" is H(uniform) - H(belief), in bits, divided by log2(G) so it lies in
@@ -18,11 +19,20 @@ moves, in this drone's frame) and a class part o^c (what is known about its logo
   relative yaw as heading, their last velocity, and a class part of zeros.  Attention
   then sees which people another drone is already close to and facing, which is what
   lets two drones learn not to chase the same person.
+* Choice: ``claims_first`` is 1 for another drone that comes before this one in the
+  team's order (drone ids sorted), 0 otherwise and for persons.  Two drones near the
+  same person must break the tie the same way, each from its own view; the greedy
+  baseline breaks it by that order (drone_agent.greedy), and without the flag a drone
+  cannot tell which of the two it is: a clone of greedy then averages "take it" and
+  "leave it" and both drones stall side by side (measured: street-busy seed 0, the
+  drones within 10 m of each other in half of the decisions, TC 46).
 
 The network (:class:`ViewpointPolicy`): the self-attention block of eq. (11) over the
 physical parts, the class part concatenated and mapped back by W_c, the pooling
 attention of eq. (12) with a learned seed per head, and a dense layer to the mean and
-log-std of a diagonal Gaussian over the action a = (dx, dy, dyaw).
+log-std of a diagonal Gaussian over the action a = (dx, dy, dyaw): the recommended
+viewpoint's offset in this drone's frame over 10 m and its yaw offset over pi
+(:func:`action_to_viewpoint`).
 
 * Choice: the action is *clipped* to [-1, 1] where it is used (:func:`action_to_viewpoint`),
   not squashed by tanh, so PPO's log-probabilities are those of the plain Gaussian.
@@ -46,8 +56,8 @@ from torch import nn
 
 from drone_agent.beliefs import CLASSIFIED_THRESHOLD
 
-#: o^p: x, y, cos and sin of the relative heading, vx, vy, is_drone.
-PHYSICAL_DIM = 7
+#: o^p: x, y, cos and sin of the relative heading, vx, vy, is_drone, claims_first.
+PHYSICAL_DIM = 8
 #: o^c: global information, local information, classified flag.
 CLASS_DIM = 3
 #: a = (dx, dy, dyaw), each in [-1, 1].
@@ -58,14 +68,22 @@ POSITION_SCALE_M = 10.0
 MIN_HEADING_SPEED_M_S = 0.2
 #: The policy's period tau_h (NOTES: 0.25 s).
 STEP_S = 0.25
-#: NOTES: at test time the action is read as a viewpoint 3 a_xy metres away.
-VIEWPOINT_REACH_M = 3.0
-#: NOTES: a yaw change of up to 60 deg/s over one step.
+#: The action is read as a viewpoint up to this far (x and y each) in training and in the
+#: system alike (see :func:`action_to_viewpoint`).  Choice: 10 m, not the NOTES' 3 m: the
+#: MPC flies at up to 5 m/s and slows for a goal it is about to reach, so with 3 m
+#: viewpoints the drones flew street-busy seed 3 at mean 1.9-2.0 m/s, never above 3.8,
+#: while greedy's farther viewpoints had them at 4.2-4.9 m/s 10 % of the time.
+VIEWPOINT_REACH_M = 10.0
+#: The viewpoint's yaw is the drone's yaw + a_yaw * pi: any heading is reachable.
+VIEWPOINT_YAW_REACH_RAD = math.pi
+#: NOTES: a yaw change of up to 60 deg/s over one step (the training drone's turn rate).
 YAW_STEP_RAD = math.radians(60.0) * STEP_S
 #: Log-std bounds of the action Gaussian (std from 0.007 to 7.4).
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 #: Initial action std: wide enough to explore, narrow enough that few actions clip.
 INITIAL_LOG_STD = -0.5
+#: The shipped weights of `ommatidia train-policy`'s defaults, the learned policy's default.
+DEFAULT_WEIGHTS = Path(__file__).with_name("weights") / "viewpoint_policy.pt"
 
 
 # -- observation ------------------------------------------------------------------------
@@ -136,6 +154,7 @@ def encode_observation(person_xy: np.ndarray, person_velocity: np.ndarray,
                        global_belief: np.ndarray, local_probs: np.ndarray,
                        drone_pose: np.ndarray, other_drone_poses: np.ndarray | None = None,
                        other_drone_velocity: np.ndarray | None = None,
+                       other_drone_first: np.ndarray | None = None,
                        person_mask: np.ndarray | None = None,
                        person_heading: np.ndarray | None = None) -> EncodedObservation:
     """The observation set o_q of a drone (section 5.2), as laid out in the module doc.
@@ -144,7 +163,9 @@ def encode_observation(person_xy: np.ndarray, person_velocity: np.ndarray,
     velocities (world frame); ``global_belief`` (..., N, G): the shared beliefs;
     ``local_probs`` (..., N, G): this drone's last measurement of each person (uniform
     if none); ``drone_pose`` (..., 3): x, y, yaw (radians); ``other_drone_poses``
-    (..., M, 3) and ``other_drone_velocity`` (..., M, 2, default 0); ``person_mask``
+    (..., M, 3), ``other_drone_velocity`` (..., M, 2, default 0) and
+    ``other_drone_first`` (..., M): which of them claim before this drone (default none,
+    as for the team's first drone); ``person_mask``
     (..., N): which person rows are real (default all); ``person_heading`` (..., N): true
     headings where they are known, else headings come from the velocities.  All leading
     shapes must agree, so a batched environment encodes every drone in one call.
@@ -166,7 +187,7 @@ def encode_observation(person_xy: np.ndarray, person_velocity: np.ndarray,
         (np.stack([np.cos(rel_heading), np.sin(rel_heading)], axis=-1)
          * heading_known[..., None]),
         to_drone_frame(person_velocity, yaw),
-        np.zeros(lead + (n, 1)),
+        np.zeros(lead + (n, 2)),
     ], axis=-1)
     persons_c = np.stack([
         information_fraction(global_belief),
@@ -182,6 +203,8 @@ def encode_observation(person_xy: np.ndarray, person_velocity: np.ndarray,
     m = other.shape[-2]
     other_v = (np.zeros(lead + (m, 2)) if other_drone_velocity is None
                else np.asarray(other_drone_velocity, dtype=float))
+    first = (np.zeros(lead + (m,)) if other_drone_first is None
+             else np.broadcast_to(np.asarray(other_drone_first, dtype=float), lead + (m,)))
     rel_d = to_drone_frame(other[..., :2] - np.stack([x, y], axis=-1)[..., None, :], yaw)
     rel_yaw = other[..., 2] - yaw[..., None]
     drones_p = np.concatenate([
@@ -189,6 +212,7 @@ def encode_observation(person_xy: np.ndarray, person_velocity: np.ndarray,
         np.stack([np.cos(rel_yaw), np.sin(rel_yaw)], axis=-1),
         to_drone_frame(other_v, yaw),
         np.ones(lead + (m, 1)),
+        first[..., None],
     ], axis=-1)
     physical = np.concatenate([persons_p, drones_p], axis=-2)
     class_info = np.concatenate([persons_c, np.zeros(lead + (m, CLASS_DIM))], axis=-2)
@@ -199,26 +223,63 @@ def encode_observation(person_xy: np.ndarray, person_velocity: np.ndarray,
     return EncodedObservation(physical.astype(np.float32), class_info.astype(np.float32), mask)
 
 
-def action_to_viewpoint(drone_pose: np.ndarray, action: np.ndarray,
-                        reach_m: float = VIEWPOINT_REACH_M,
-                        yaw_step_rad: float = YAW_STEP_RAD) -> np.ndarray:
+def action_to_viewpoint(drone_pose: np.ndarray, action: np.ndarray) -> np.ndarray:
     """The recommended viewpoint (x, y, yaw) (..., 3) for an action (..., 3).
 
-    The action is clipped to [-1, 1] (the policy's Gaussian is not squashed).  NOTES: the
-    viewpoint is the current position + R(yaw) * reach * a_xy, and the yaw changes by
-    a_yaw * 60 deg/s * 0.25 s.  ``reach_m`` is 3 m when the viewpoint is handed to the
-    MPC (the NOTES' test-time reading, so that the drone flies at speed) and 0.5 m
-    (2 m/s over one step) in the training environment, where the drone is there by the
-    next step; the direction, which is what the policy chooses, is the same.
+    The action is clipped to [-1, 1] (the policy's Gaussian is not squashed).  NOTES'
+    test-time reading: the viewpoint is the current position + R(yaw) * reach * a_xy
+    (reach :data:`VIEWPOINT_REACH_M`); its yaw is the drone's + pi * a_yaw.  Choice: the
+    action means this *viewpoint* in training as well (the NOTES' training reading, a displacement of up to one step,
+    made a policy that learned "go there" overshoot 6x when its action was read as a
+    3 m viewpoint): the training drone flies towards the viewpoint at its speed limit
+    (:func:`move_towards`) and the system hands the same viewpoint to the MPC, so one
+    action is one thing everywhere, and the greedy baseline's viewpoints convert to
+    actions exactly (:func:`viewpoint_to_action`), which is what imitation needs.
     """
     pose = np.asarray(drone_pose, dtype=float)
     a = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
     yaw = pose[..., 2]
     c, s = np.cos(yaw), np.sin(yaw)
-    dx = reach_m * (c * a[..., 0] - s * a[..., 1])
-    dy = reach_m * (s * a[..., 0] + c * a[..., 1])
-    new_yaw = np.angle(np.exp(1j * (yaw + yaw_step_rad * a[..., 2])))
+    dx = VIEWPOINT_REACH_M * (c * a[..., 0] - s * a[..., 1])
+    dy = VIEWPOINT_REACH_M * (s * a[..., 0] + c * a[..., 1])
+    new_yaw = wrap_angle(yaw + VIEWPOINT_YAW_REACH_RAD * a[..., 2])
     return np.stack([pose[..., 0] + dx, pose[..., 1] + dy, new_yaw], axis=-1)
+
+
+def viewpoint_to_action(drone_pose: np.ndarray, viewpoint: np.ndarray) -> np.ndarray:
+    """The action (..., 3) whose viewpoint is ``viewpoint`` (..., 3), the inverse of
+    :func:`action_to_viewpoint`: exact when the viewpoint lies within the reach box
+    (|dx|, |dy| <= :data:`VIEWPOINT_REACH_M` in the drone frame), else the offset is shrunk into the box along
+    its own direction, so the drone still flies straight at the viewpoint (a
+    component-wise clip would bend its course)."""
+    pose = np.asarray(drone_pose, dtype=float)
+    viewpoint = np.asarray(viewpoint, dtype=float)
+    offset = to_drone_frame((viewpoint[..., :2] - pose[..., :2])[..., None, :],
+                            pose[..., 2])[..., 0, :] / VIEWPOINT_REACH_M
+    scale = np.maximum(np.abs(offset).max(axis=-1, keepdims=True), 1.0)
+    turn = wrap_angle(viewpoint[..., 2] - pose[..., 2]) / VIEWPOINT_YAW_REACH_RAD
+    return np.concatenate([offset / scale, turn[..., None]], axis=-1)
+
+
+def move_towards(drone_pose: np.ndarray, viewpoint: np.ndarray, move_m: float,
+                 turn_rad: float) -> np.ndarray:
+    """The pose (..., 3) after one step of a drone at ``drone_pose`` flying to
+    ``viewpoint``: straight at it by at most ``move_m``, turning towards its yaw (the
+    short way) by at most ``turn_rad``; the training environment's stand-in for the
+    MPC, whose speed and yaw-rate limits these are (NOTES: 2 m/s, 60 deg/s)."""
+    pose = np.asarray(drone_pose, dtype=float)
+    viewpoint = np.asarray(viewpoint, dtype=float)
+    offset = viewpoint[..., :2] - pose[..., :2]
+    distance = np.linalg.norm(offset, axis=-1, keepdims=True)
+    step = offset * np.minimum(1.0, move_m / np.maximum(distance, 1e-12))
+    turn = np.clip(wrap_angle(viewpoint[..., 2] - pose[..., 2]), -turn_rad, turn_rad)
+    return np.concatenate([pose[..., :2] + step, wrap_angle(pose[..., 2] + turn)[..., None]],
+                          axis=-1)
+
+
+def wrap_angle(angle: np.ndarray) -> np.ndarray:
+    """Angles wrapped into (-pi, pi]."""
+    return np.angle(np.exp(1j * np.asarray(angle, dtype=float)))
 
 
 # -- network ----------------------------------------------------------------------------
@@ -372,13 +433,12 @@ class ViewpointPolicy(nn.Module):
 
 
 def recommend_viewpoint(policy: ViewpointPolicy, obs: EncodedObservation,
-                        drone_pose: np.ndarray, reach_m: float = VIEWPOINT_REACH_M
-                        ) -> np.ndarray:
+                        drone_pose: np.ndarray) -> np.ndarray:
     """One decision: the viewpoint (x, y, yaw) for one drone's observation (the mean
     action: at test time the policy is used deterministically)."""
     with torch.inference_mode():
         action = policy.act(ObservationBatch.from_encoded(obs), deterministic=True)[0]
-    return action_to_viewpoint(drone_pose, action.numpy(), reach_m)
+    return action_to_viewpoint(drone_pose, action.numpy())
 
 
 def load_policy(path: str | Path) -> ViewpointPolicy:

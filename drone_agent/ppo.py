@@ -63,6 +63,12 @@ class PPOConfig:
     heads: int = 4
     env: EnvConfig = field(default_factory=EnvConfig)
     curriculum: tuple[tuple[float, int, int], ...] = DEFAULT_CURRICULUM
+    #: Fine-tuning a warm start (:func:`train`'s ``init``): its log-std is reset to this
+    #: (std 0.22: explores around the cloned actions without leaving them) ...
+    init_log_std: float = -1.5
+    #: ... and the first iterations fit only the critic, whose fresh values would
+    #: otherwise give the first actor updates advantages of pure noise.
+    critic_warmup: int = 3
 
 
 @dataclass(frozen=True)
@@ -111,9 +117,12 @@ def gae(rewards: np.ndarray, values: np.ndarray, dones: np.ndarray, last_value: 
 def ppo_loss(policy: ViewpointPolicy, batch: ObservationBatch, actions: torch.Tensor,
              old_log_prob: torch.Tensor, old_mean: torch.Tensor, old_std: torch.Tensor,
              advantages: torch.Tensor, returns: torch.Tensor, kl_coeff: float,
-             config: PPOConfig) -> tuple[torch.Tensor, dict[str, float]]:
+             config: PPOConfig, train_actor: bool = True
+             ) -> tuple[torch.Tensor, dict[str, float]]:
     """The PPO objective to minimise: -clipped surrogate + kl_coeff KL(old || new)
-    - entropy_coeff entropy + value_coeff (V - return)^2, means over the minibatch."""
+    - entropy_coeff entropy + value_coeff (V - return)^2, means over the minibatch; only
+    the value term when not ``train_actor`` (the critic's warm-up: the actor then gets
+    no gradient at all)."""
     dist = policy.distribution(batch)
     log_prob = dist.log_prob(actions).sum(-1)
     ratio = torch.exp(log_prob - old_log_prob)
@@ -123,8 +132,9 @@ def ppo_loss(policy: ViewpointPolicy, batch: ObservationBatch, actions: torch.Te
     kl = torch.distributions.kl_divergence(old, dist).sum(-1).mean()
     entropy = dist.entropy().sum(-1).mean()
     value_loss = (policy.value(batch) - returns).pow(2).mean()
-    loss = (-surrogate.mean() + kl_coeff * kl - config.entropy_coeff * entropy
-            + config.value_coeff * value_loss)
+    loss = config.value_coeff * value_loss
+    if train_actor:
+        loss = loss - surrogate.mean() + kl_coeff * kl - config.entropy_coeff * entropy
     return loss, {"policy_loss": float(-surrogate.mean().detach()),
                   "value_loss": float(value_loss.detach()),
                   "entropy": float(entropy.detach()), "kl": float(kl.detach())}
@@ -176,7 +186,8 @@ class _Rollout:
 
 
 def update(policy: ViewpointPolicy, optimizer: torch.optim.Optimizer, rollout: _Rollout,
-           kl_coeff: float, config: PPOConfig, generator: torch.Generator) -> dict[str, float]:
+           kl_coeff: float, config: PPOConfig, generator: torch.Generator,
+           train_actor: bool = True) -> dict[str, float]:
     """``epochs`` passes of minibatch gradient steps over a rollout; mean statistics."""
     size = len(rollout.actions)
     totals: dict[str, float] = {}
@@ -190,7 +201,7 @@ def update(policy: ViewpointPolicy, optimizer: torch.optim.Optimizer, rollout: _
             loss, stats = ppo_loss(policy, rollout.batch[idx], rollout.actions[idx],
                                    rollout.log_probs[idx], rollout.means[idx],
                                    rollout.stds[idx], rollout.advantages[idx],
-                                   rollout.returns[idx], kl_coeff, config)
+                                   rollout.returns[idx], kl_coeff, config, train_actor)
             optimizer.zero_grad()
             loss.backward()
             for group in groups:
@@ -237,18 +248,42 @@ def plot_learning_curve(csv_path: Path, png_path: Path) -> None:
     plt.close(fig)
 
 
+def fine_tune_config(env: EnvConfig) -> PPOConfig:
+    """PPO after cloning (`ommatidia train-policy`): in the clone's arena ``env``, with
+    all its person counts from the start (the NOTES' curriculum eases learning from
+    scratch; a clone already copes with a crowd) and a third of the NOTES' step size, so
+    that the first updates, on a critic still young, cannot undo the clone."""
+    return dataclasses.replace(PPOConfig(), env=env, lr=1e-4,
+                               curriculum=((0.0, env.persons[0], env.persons[1]),))
+
+
+def warm_start(policy: ViewpointPolicy, init: Path, log_std: float) -> None:
+    """Load the state_dict ``init`` (e.g. :func:`drone_agent.imitation.clone`'s) into
+    ``policy`` and make its action std ``exp(log_std)`` everywhere: a cloned actor's
+    log-std was never trained, and PPO's exploration should stay near the clone."""
+    policy.load_state_dict(torch.load(Path(init), map_location="cpu", weights_only=True))
+    dim = policy.action_head.out_features // 2
+    with torch.no_grad():
+        policy.action_head.weight[dim:] = 0.0
+        policy.action_head.bias[dim:] = log_std
+
+
 def train(steps: int, out: Path, progress: Callable[[IterationLog], None] | None = None,
-          resume: bool = True, seed: int = 0, config: PPOConfig = PPOConfig()
-          ) -> ViewpointPolicy:
+          resume: bool = True, seed: int = 0, config: PPOConfig = PPOConfig(),
+          init: Path | None = None) -> ViewpointPolicy:
     """Train for ``steps`` environment steps in total (one step of one environment, all
     its drones), resuming from ``<stem>.ckpt.pt`` when ``resume`` and it exists (its steps
-    count towards ``steps``); a checkpoint is written after every iteration.  Returns
-    the policy and writes its state_dict to ``out``."""
+    count towards ``steps``); a checkpoint is written after every iteration.  A fresh
+    run starts from the weights ``init`` when given (:func:`warm_start`), fitting only
+    the critic for ``config.critic_warmup`` iterations.  Returns the policy and writes
+    its state_dict to ``out``."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     csv_path, png_path, ckpt_path = output_paths(out)
     torch.manual_seed(seed)
     policy = ViewpointPolicy(config.width, config.heads)
+    if init is not None:
+        warm_start(policy, init, config.init_log_std)
     optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr)
     step, iteration, kl_coeff = 0, 0, config.kl_coeff
     if resume and ckpt_path.exists():
@@ -270,8 +305,11 @@ def train(steps: int, out: Path, progress: Callable[[IterationLog], None] | None
     while step < steps:
         env.set_person_range(*curriculum_stage(config.curriculum, step / steps))
         rollout = _Rollout(policy, env, config.rollout_steps, config)
-        stats = update(policy, optimizer, rollout, kl_coeff, config, generator)
-        kl_coeff = adapt_kl_coeff(kl_coeff, stats["kl"], config.kl_target)
+        warming = init is not None and iteration < config.critic_warmup
+        stats = update(policy, optimizer, rollout, kl_coeff, config, generator,
+                       train_actor=not warming)
+        if not warming:
+            kl_coeff = adapt_kl_coeff(kl_coeff, stats["kl"], config.kl_target)
         step += config.rollout_steps * config.num_envs
         iteration += 1
         row = IterationLog(

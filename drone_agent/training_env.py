@@ -8,17 +8,22 @@
   person faces a random fixed direction), logo class uniform over G;
 * 1 or more drones at a fixed height, each with the site's drone camera (pitched 45
   degrees down, 90-degree horizontal field of view, 1440 x 900: ``sim_bridge.site``'s
-  drone defaults, so training sees the images the simulator will give); a drone is at
-  its recommended viewpoint by the next step (tau_h = 0.25 s, section 5.2.1), moving
-  up to 0.5 m and turning up to 15 degrees per step (NOTES: 2 m/s and 60 deg/s); drones
-  may fly up to 5 m beyond the walls (a camera 10 m up sees people from about 2.3 m
+  drone defaults, so training sees the images the simulator will give); an action is a
+  recommended viewpoint up to 10 m away (:func:`drone_agent.policy.action_to_viewpoint`,
+  the same reading as in the system, where the MPC flies there), and each step of
+  tau_h = 0.25 s the drone flies straight towards it by up to 0.5 m and turns towards
+  its yaw by up to 15 degrees (NOTES: 2 m/s and 60 deg/s); drones may fly up to 5 m
+  beyond the walls (a camera 10 m up sees people from about 2.3 m
   ahead, so without it a person standing at a wall and facing it could never be seen);
 * each step, every drone's image gives the classifier output of
   :mod:`sim_bridge.classifier` for every person in it, from the logo's depth (that of the
   person's foot point, as in :mod:`sim_bridge.sensor`), the person's facing and its
   visible fraction (below), and the shared beliefs are conflated (eq. 10) with every
   drone's outputs while their largest entry is below 0.95 (NOTES);
-* reward per drone (NOTES): -0.01 ||a_xy|| - 0.01 |a_yaw| for its own action, plus the
+* reward per drone (NOTES): -0.01 ||a_xy|| - 0.01 |a_yaw| for its own motion, with a_xy
+  and a_yaw its displacement and turn over one step's limits (the NOTES' action units,
+  where an action was one step's motion; a far viewpoint costs no more than a near one
+  that the drone cannot reach in one step either), plus the
   team's +5 per newly classified person, and +100 with the episode's end when all are
   classified, otherwise -0.3 plus the decrease of the summed belief entropy in bits;
   the episode also ends after ``horizon`` (400) steps.  Environments reset themselves.
@@ -53,7 +58,9 @@ from drone_agent.policy import (
     action_to_viewpoint,
     encode_observation,
     entropy_bits,
-    to_drone_frame,
+    move_towards,
+    viewpoint_to_action,
+    wrap_angle,
 )
 from sim_bridge.classifier import ClassifierParams, class_probabilities, facing_cosine, logo_pixels
 
@@ -81,6 +88,7 @@ class EnvConfig:
     hfov_deg: float = 90.0
     step_s: float = STEP_S
     move_m: float = 2.0 * STEP_S                # NOTES: up to 2 m/s
+    turn_rad: float = YAW_STEP_RAD              # NOTES: up to 60 deg/s
     move_cost: float = 0.01
     classified_bonus: float = 5.0
     all_classified_bonus: float = 100.0
@@ -279,16 +287,17 @@ class TrainingEnv:
         return (entropy_bits(self.belief) * self.person_mask).sum(axis=-1)
 
     def step(self, actions: np.ndarray) -> StepResult:
-        """Apply actions (E, D, 3) (clipped to [-1, 1]) for one step of tau_h."""
+        """Apply actions (E, D, 3) (viewpoints, clipped to [-1, 1]) for one step of tau_h."""
         c = self.config
-        a = np.clip(np.asarray(actions, dtype=float), -1.0, 1.0)
         entropy_before, classified_before = self.summed_entropy_bits(), self.classified()
 
-        new_pose = action_to_viewpoint(self.drone_pose, a, reach_m=c.move_m,
-                                       yaw_step_rad=YAW_STEP_RAD)
+        new_pose = move_towards(self.drone_pose, action_to_viewpoint(self.drone_pose, actions),
+                                c.move_m, c.turn_rad)
         new_pose[..., :2] = np.clip(new_pose[..., :2], -c.drone_margin_m,
                                     np.array(c.arena_m) + c.drone_margin_m)
-        self.drone_velocity = (new_pose[..., :2] - self.drone_pose[..., :2]) / c.step_s
+        displacement = new_pose[..., :2] - self.drone_pose[..., :2]
+        turn = np.abs(wrap_angle(new_pose[..., 2] - self.drone_pose[..., 2]))
+        self.drone_velocity = displacement / c.step_s
         self.drone_pose = new_pose
         self._move_persons()
         probs, _ = self.classifier_outputs()
@@ -301,7 +310,8 @@ class TrainingEnv:
         team = c.classified_bonus * newly + np.where(
             all_done, c.all_classified_bonus,
             -c.step_cost + (entropy_before - self.summed_entropy_bits()))
-        movement = -c.move_cost * (np.linalg.norm(a[..., :2], axis=-1) + np.abs(a[..., 2]))
+        movement = -c.move_cost * (np.linalg.norm(displacement, axis=-1) / c.move_m
+                                   + turn / c.turn_rad)
         reward = team[:, None] + movement
 
         self.elapsed += 1
@@ -331,20 +341,21 @@ class TrainingEnv:
             per_drone(self.belief), self.local_probs, self.drone_pose,
             other_drone_poses=self.drone_pose[:, self._others].reshape(lead + (d - 1, 3)),
             other_drone_velocity=self.drone_velocity[:, self._others].reshape(lead + (d - 1, 2)),
+            other_drone_first=self._others < np.arange(d)[:, None],
             person_mask=np.broadcast_to(self.person_mask[:, None], lead + (n,)))
 
 
 def greedy_actions(env: TrainingEnv) -> np.ndarray:
-    """The greedy baseline's actions (E, D, 3) (:func:`drone_agent.greedy.greedy_viewpoints`
-    on what the policy knows: positions, velocities, beliefs), each viewpoint read back
-    as the action that reaches it, clipped to one step's reach."""
+    """The greedy baseline's actions (E, D, 3): :func:`drone_agent.greedy.greedy_viewpoints`
+    on what the policy knows (positions, velocities, beliefs; the drones claim in index
+    order, which the policy sees as ``claims_first``), each viewpoint read back as its
+    action (:func:`drone_agent.policy.viewpoint_to_action`: exact
+    within reach, shrunk along its direction beyond, so the training drone flies
+    exactly as towards the greedy viewpoint itself); the imitation target of
+    :mod:`drone_agent.imitation`.  A drone with nobody left to classify stays (action 0)."""
     c = env.config
-    viewpoints, found = greedy_viewpoints(
+    viewpoints, _ = greedy_viewpoints(
         env.drone_pose, env.person_xy, env.person_velocity,
         env.person_mask & ~env.classified(), lead_s=c.step_s,
         orbit_step_rad=c.move_m / GREEDY_STANDOFF_M)
-    pose = env.drone_pose
-    local = to_drone_frame((viewpoints[..., :2] - pose[..., :2])[..., None, :], pose[..., 2])[..., 0, :]
-    turn = np.angle(np.exp(1j * (viewpoints[..., 2] - pose[..., 2])))
-    act = np.concatenate([local / c.move_m, (turn / YAW_STEP_RAD)[..., None]], axis=-1)
-    return np.where(found[..., None], np.clip(act, -1.0, 1.0), 0.0)
+    return viewpoint_to_action(env.drone_pose, viewpoints)

@@ -16,6 +16,8 @@ from .mesh import MeshError
 from .pipeline import MODES, RunRecord, run_scene
 
 DEFAULT_SCENE = "street-busy"
+#: train-policy's DAgger rounds and PPO steps after cloning: those of the shipped weights.
+BC_ROUNDS, PPO_STEPS = 40, 0
 
 
 class Progress:
@@ -210,8 +212,17 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_train_policy(args: argparse.Namespace) -> int:
-    from drone_agent.ppo import output_paths, train
-    bar = Progress("train-policy", unit="steps")
+    """The learned policy's recipe (issue 7): DAgger cloning of greedy into ``<stem>.bc.pt``
+    (drone_agent.imitation; skipped when that file exists, unless --fresh), then PPO from
+    it (drone_agent.ppo, resumable).  One torch thread: the networks' matrices are small
+    (more threads only contend on a 2-core machine) and the run is then repeatable."""
+    import torch
+
+    from drone_agent.imitation import ImitationConfig, clone
+    from drone_agent.ppo import fine_tune_config, output_paths, train
+    torch.set_num_threads(1)
+    out = Path(args.out)
+    cloned = out.with_name(out.stem + ".bc.pt")
     last: list = []
 
     def progress(log) -> None:
@@ -219,17 +230,29 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
         bar(min(log.step, args.steps), args.steps)
 
     try:
-        train(args.steps, Path(args.out), progress, resume=not args.fresh, seed=args.seed)
+        imitation = ImitationConfig(rounds=args.bc_rounds)
+        if args.fresh or not cloned.exists():
+            bar = Progress("train-policy: cloning greedy", unit="rounds")
+            clone(cloned, lambda row: bar(row.round, args.bc_rounds), seed=args.seed,
+                  config=imitation)
+        else:
+            print(f"cloning done before: starting from {cloned} (--fresh to redo it)",
+                  file=sys.stderr)
+        bar = Progress("train-policy: PPO", unit="steps")
+        train(args.steps, out, progress, resume=not args.fresh, seed=args.seed,
+              config=fine_tune_config(imitation.env), init=cloned)
     except KeyboardInterrupt:
         # the checkpoint of the last finished iteration is on disk: run again to resume
-        checkpoint = output_paths(Path(args.out))[2]
-        print(f"\ninterrupted; the same command resumes from {checkpoint}", file=sys.stderr)
+        checkpoint = output_paths(out)[2]
+        print(f"\ninterrupted; the same command resumes from {checkpoint} (the cloning "
+              f"phase, minutes, is redone unless {cloned} was written)", file=sys.stderr)
         return 130
     if last:
         log = last[0]
-        print(f"{log.step} steps; last iteration: mean return {log.mean_return:.1f}, "
-              f"classified {100 * log.classified_fraction:.0f} %; weights in {args.out}, "
-              f"curve and log beside it (.png, .csv)")
+        print(f"{log.step} PPO steps; last iteration: mean return {log.mean_return:.1f}, "
+              f"classified {100 * log.classified_fraction:.0f} %", file=sys.stderr)
+    print(f"weights in {out}; curves and logs beside it: {cloned.stem}.csv/.png (cloning), "
+          f"{out.stem}.csv/.png (PPO)")
     return 0
 
 
@@ -401,14 +424,20 @@ def build_parser() -> argparse.ArgumentParser:
                        help="the viewpoint policy's inference time per decision")
     bench.set_defaults(func=cmd_bench)
 
-    tp = sub.add_parser("train-policy", help="train the viewpoint policy (PPO), resumable")
-    tp.add_argument("--steps", type=_positive, default=2_000_000,
-                    help="environment steps in total, a resumed run's included")
+    tp = sub.add_parser("train-policy", help="train the viewpoint policy: clone greedy, "
+                        "then PPO (resumable); the defaults give the shipped weights")
+    tp.add_argument("--bc-rounds", type=_positive, default=BC_ROUNDS, metavar="N",
+                    help="DAgger rounds cloning the greedy baseline (the warm start)")
+    tp.add_argument("--steps", type=_non_negative, default=PPO_STEPS,
+                    help="PPO environment steps after cloning, a resumed run's included "
+                         "(0: ship the clone)")
     tp.add_argument("--out", default="policy.pt", metavar="PATH",
-                    help="weights (a state_dict); the checkpoint (.ckpt.pt), the log (.csv) "
-                         "and the learning curve (.png) go beside it")
+                    help="weights (a state_dict); the clone (.bc.pt, with its .bc.csv and "
+                         ".bc.png), PPO's checkpoint (.ckpt.pt), log (.csv) and learning "
+                         "curve (.png) go beside it")
     tp.add_argument("--seed", type=int, default=0)
-    tp.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint")
+    tp.add_argument("--fresh", action="store_true",
+                    help="redo the cloning and ignore an existing PPO checkpoint")
     tp.set_defaults(func=cmd_train_policy)
 
     rep = sub.add_parser("report", help="all sequences x modes x seeds, mean, as a table")

@@ -15,8 +15,10 @@ from drone_agent.policy import (
     action_to_viewpoint,
     encode_observation,
     load_policy,
+    move_towards,
     policy_inference_ms,
     recommend_viewpoint,
+    viewpoint_to_action,
 )
 
 
@@ -118,15 +120,27 @@ def test_encode_observation_hand_checked():
     assert obs.mask.all()
     # Person 0: 3 m straight ahead, walking ahead at 1 m/s, nothing known globally, a
     # certain last measurement locally.
-    np.testing.assert_allclose(obs.physical[0], [0.3, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(obs.physical[0], [0.3, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0],
+                               atol=1e-6)
     np.testing.assert_allclose(obs.class_info[0], [0.0, 1.0, 0.0], atol=1e-6)
     # Person 1: 3 m to the left (drone frame y is left), heading unknown -> (0, 0).
     np.testing.assert_allclose(obs.physical[1, :4], [0.0, 0.3, 0.0, 0.0], atol=1e-6)
     h = -(certain * np.log2(certain)).sum()
     np.testing.assert_allclose(obs.class_info[1], [1 - h / math.log2(g), 0.0, 1.0], atol=1e-6)
-    # The other drone: 10 m ahead, facing us, flying towards us, flagged, no class part.
-    np.testing.assert_allclose(obs.physical[2], [1.0, 0.0, -1.0, 0.0, -2.0, 0.0, 1.0], atol=1e-6)
+    # The other drone: 10 m ahead, facing us, flying towards us, flagged, claiming after
+    # us (the default), no class part.
+    np.testing.assert_allclose(obs.physical[2], [1.0, 0.0, -1.0, 0.0, -2.0, 0.0, 1.0, 0.0],
+                               atol=1e-6)
     np.testing.assert_array_equal(obs.class_info[2], 0.0)
+
+
+def test_other_drones_that_claim_first_are_flagged():
+    g = 6
+    obs = encode_observation(np.zeros((1, 2)), np.zeros((1, 2)), np.full((1, g), 1 / g),
+                             np.full((1, g), 1 / g), np.zeros(3),
+                             other_drone_poses=np.ones((2, 3)),
+                             other_drone_first=np.array([True, False]))
+    np.testing.assert_array_equal(obs.physical[:, 6:], [[0, 0], [1, 1], [1, 0]])
 
 
 def test_encode_observation_batches_over_leading_axes_and_zeroes_padding():
@@ -151,15 +165,40 @@ def test_encode_observation_batches_over_leading_axes_and_zeroes_padding():
 def test_action_to_viewpoint():
     pose = np.array([1.0, 2.0, math.pi / 2])
     np.testing.assert_allclose(action_to_viewpoint(pose, np.array([1.0, 0.0, 0.0])),
-                               [1.0, 5.0, math.pi / 2], atol=1e-12)  # 3 m ahead
-    np.testing.assert_allclose(action_to_viewpoint(pose, np.array([0.0, 0.5, 1.0])),
-                               [-0.5, 2.0, math.pi / 2 + math.radians(15)], atol=1e-12)
-    # Clipped to [-1, 1]; the training reach; yaw wrapped into (-pi, pi].
-    np.testing.assert_allclose(action_to_viewpoint(pose, np.array([7.0, 0.0, 0.0]), reach_m=0.5),
-                               [1.0, 2.5, math.pi / 2], atol=1e-12)
-    turned = action_to_viewpoint(np.array([0.0, 0.0, math.pi - 0.1]), np.array([0.0, 0.0, 1.0]))
-    assert turned[2] == pytest.approx(-math.pi - 0.1 + math.radians(15))
+                               [1.0, 12.0, math.pi / 2], atol=1e-12)  # 10 m ahead
+    np.testing.assert_allclose(action_to_viewpoint(pose, np.array([0.0, 0.5, 0.25])),
+                               [-4.0, 2.0, 3 * math.pi / 4], atol=1e-12)
+    # Clipped to [-1, 1]; yaw wrapped into (-pi, pi].
+    np.testing.assert_allclose(action_to_viewpoint(pose, np.array([7.0, 0.0, 0.0])),
+                               [1.0, 12.0, math.pi / 2], atol=1e-12)
+    turned = action_to_viewpoint(np.array([0.0, 0.0, math.pi - 0.1]), np.array([0.0, 0.0, 0.5]))
+    assert turned[2] == pytest.approx(-0.1 - math.pi / 2)
     assert action_to_viewpoint(np.zeros((4, 2, 3)), np.zeros((4, 2, 3))).shape == (4, 2, 3)
+
+
+def test_viewpoint_action_round_trip_is_exact_within_reach():
+    rng = np.random.default_rng(7)
+    pose = np.concatenate([rng.uniform(-20, 20, (200, 2)), rng.uniform(-np.pi, np.pi, (200, 1))],
+                          axis=-1)
+    # Any viewpoint whose drone-frame offset is within the 10 m box, any yaw.
+    action = rng.uniform(-1, 1, (200, 3))
+    view = action_to_viewpoint(pose, action)
+    np.testing.assert_allclose(viewpoint_to_action(pose, view), action, atol=1e-9)
+    np.testing.assert_allclose(action_to_viewpoint(pose, viewpoint_to_action(pose, view)), view,
+                               atol=1e-9)
+    # Beyond reach: the same direction, on the box's edge.
+    a = viewpoint_to_action(np.array([0.0, 0.0, math.pi / 2]), np.array([40.0, 20.0, 0.0]))
+    np.testing.assert_allclose(a, [0.5, -1.0, -0.5], atol=1e-12)
+
+
+def test_move_towards_respects_the_speed_and_turn_limits():
+    pose = np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 3.0], [0.0, 0.0, 0.0]])
+    view = np.array([[3.0, 4.0, 1.0], [1.2, 1.0, -3.0], [0.0, 0.0, 0.0]])
+    moved = move_towards(pose, view, move_m=0.5, turn_rad=0.2)
+    np.testing.assert_allclose(moved[0], [0.3, 0.4, 0.2], atol=1e-12)   # straight at it
+    # Near: arrives; the short way round through pi.
+    np.testing.assert_allclose(moved[1], [1.2, 1.0, 3.2 - 2 * math.pi], atol=1e-12)
+    np.testing.assert_array_equal(moved[2], pose[2])                    # there: stays
 
 
 def test_load_policy_round_trip(tmp_path, policy):

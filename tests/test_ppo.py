@@ -98,22 +98,64 @@ def test_resume_continues_the_step_count(tmp_path):
         assert [int(r["step"]) for r in csv.DictReader(f)] == [64]
 
 
-def test_train_policy_command_trains_and_resumes(tmp_path, monkeypatch):
+def test_warm_start_fits_only_the_critic_first_and_narrows_the_std(tmp_path):
+    config = PPOConfig(num_envs=4, rollout_steps=16, epochs=1, minibatch=64, width=16,
+                       heads=2, env=TINY, curriculum=((0.0, 1, 1),), critic_warmup=2)
+    torch.manual_seed(5)
+    start = ViewpointPolicy(16, 2)
+    torch.save(start.state_dict(), tmp_path / "start.pt")
+    warm = train(128, tmp_path / "warm.pt", resume=False, config=config,
+                 init=tmp_path / "start.pt")                     # 2 iterations: warm-up only
+    actor = ("actor.", "action_head.")
+    for name, value in warm.state_dict().items():
+        if name.startswith(actor) and name not in ("action_head.weight", "action_head.bias"):
+            torch.testing.assert_close(value, start.state_dict()[name])
+    torch.testing.assert_close(warm.action_head.weight[:3], start.action_head.weight[:3])
+    assert torch.all(warm.action_head.weight[3:] == 0)
+    assert torch.all(warm.action_head.bias[3:] == config.init_log_std)
+    critic_moved = any(not torch.equal(value, start.state_dict()[name])
+                       for name, value in warm.state_dict().items() if name.startswith("critic."))
+    assert critic_moved
+    # Past the warm-up the actor learns.
+    later = train(192, tmp_path / "warm.pt", resume=True, config=config,
+                  init=tmp_path / "start.pt")
+    assert not torch.equal(later.actor.pooling.seed, start.actor.pooling.seed)
+
+
+def test_train_policy_command_clones_then_trains_and_resumes(tmp_path, monkeypatch):
     import services.cli as cli
-    from drone_agent import ppo
+    from drone_agent import imitation, ppo
 
     calls = []
-    real = ppo.train
+    real_clone, real_train = imitation.clone, ppo.train
+    small = dict(width=16, heads=2, env=TINY)
 
-    def small(steps, out, progress, resume, seed):
-        calls.append((steps, resume))
-        return real(steps, out, progress, resume=resume, seed=seed,
-                    config=PPOConfig(num_envs=4, rollout_steps=16, epochs=1, minibatch=64,
-                                     width=16, heads=2, env=TINY, curriculum=((0.0, 1, 1),)))
+    def tiny_clone(out, progress, seed, config):
+        calls.append(("clone", config.rounds))
+        return real_clone(out, progress, seed=seed, config=imitation.ImitationConfig(
+            rounds=config.rounds, num_envs=4, rollout_steps=8, updates_per_round=2,
+            minibatch=32, **small))
 
-    monkeypatch.setattr(ppo, "train", small)
+    def tiny_train(steps, out, progress, resume, seed, config, init):
+        assert config.env == imitation.ImitationConfig().env   # PPO where the clone learned
+        calls.append(("ppo", steps, resume, init.name))
+        return real_train(steps, out, progress, resume=resume, seed=seed, init=init,
+                          config=PPOConfig(num_envs=4, rollout_steps=16, epochs=1,
+                                           minibatch=64, curriculum=((0.0, 1, 1),),
+                                           critic_warmup=1, **small))
+
+    monkeypatch.setattr(imitation, "clone", tiny_clone)
+    monkeypatch.setattr(ppo, "train", tiny_train)
     out = tmp_path / "p.pt"
-    assert cli.main(["train-policy", "--steps", "128", "--out", str(out)]) == 0
-    assert out.exists() and (tmp_path / "p.csv").exists() and (tmp_path / "p.png").exists()
-    assert cli.main(["train-policy", "--steps", "256", "--out", str(out), "--fresh"]) == 0
-    assert calls == [(128, True), (256, False)]
+    assert cli.main(["train-policy", "--bc-rounds", "2", "--steps", "128", "--out",
+                     str(out)]) == 0
+    for name in ("p.pt", "p.csv", "p.png", "p.bc.pt", "p.bc.csv", "p.bc.png"):
+        assert (tmp_path / name).exists(), name
+    # Again: the clone is reused and PPO resumes; --fresh redoes both.
+    assert cli.main(["train-policy", "--bc-rounds", "2", "--steps", "192", "--out",
+                     str(out)]) == 0
+    assert cli.main(["train-policy", "--bc-rounds", "2", "--steps", "0", "--out", str(out),
+                     "--fresh"]) == 0
+    assert calls == [("clone", 2), ("ppo", 128, True, "p.bc.pt"), ("ppo", 192, True, "p.bc.pt"),
+                     ("clone", 2), ("ppo", 0, False, "p.bc.pt")]
+    load_policy(out)

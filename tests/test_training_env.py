@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from camera_agent.geometry import PinholeCamera
-from drone_agent.policy import PHYSICAL_DIM, entropy_bits
+from drone_agent.greedy import greedy_viewpoints
+from drone_agent.policy import PHYSICAL_DIM, action_to_viewpoint, entropy_bits, to_drone_frame
 from drone_agent.ppo import evaluate
 from drone_agent.training_env import (
     GREEDY_STANDOFF_M,
@@ -108,11 +109,26 @@ def test_visibility_and_occlusion_rule():
 
 def test_reward_out_of_view_is_step_and_movement_cost():
     env = scripted(SMALL, [[14.0, 14.0]], [0.0], [[2.0, 2.0, math.pi]])
-    result = env.step(np.array([[[0.6, -0.8, 0.5]]]))
-    assert result.reward[0, 0] == pytest.approx(-0.3 - 0.01 * 1.0 - 0.01 * 0.5)
-    # Looking along -x: forward 0.3 m is -x, drone-left -0.4 m is +y; 7.5 degrees turn.
-    np.testing.assert_allclose(env.drone_pose[0, 0], [1.7, 2.4, -math.pi + math.radians(7.5)],
+    # A viewpoint 6 m forward (-x) and 8 m to the drone's right (+y), yawed by 0.05 pi.
+    result = env.step(np.array([[[0.6, -0.8, 0.05]]]))
+    # It flies 0.5 m (a full step) straight at it and turns 9 degrees (3/5 of a step).
+    assert result.reward[0, 0] == pytest.approx(-0.3 - 0.01 * 1.0 - 0.01 * 0.6)
+    np.testing.assert_allclose(env.drone_pose[0, 0], [1.7, 2.4, -math.pi + math.radians(9)],
                                atol=1e-12)
+
+
+def test_the_drone_flies_at_most_one_step_towards_its_viewpoint():
+    env = TrainingEnv(EnvConfig(persons=(3, 3), drones=2), 8, seed=4)
+    env.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        before = env.drone_pose.copy()
+        env.step(rng.uniform(-1.5, 1.5, (8, 2, 3)))
+        fresh = env.elapsed > 0
+        moved = np.linalg.norm(env.drone_pose[..., :2] - before[..., :2], axis=-1)[fresh]
+        turned = np.abs(np.angle(np.exp(1j * (env.drone_pose[..., 2] - before[..., 2]))))[fresh]
+        assert moved.max() <= env.config.move_m + 1e-9
+        assert turned.max() <= env.config.turn_rad + 1e-9
 
 
 def test_reward_in_view_is_the_entropy_decrease():
@@ -170,10 +186,38 @@ def test_greedy_drones_claim_different_persons():
     env = scripted(config, [[10.0, 10.0], [10.0, 25.0]], [0.0, 0.0],
                    [[8.0, 10.0, 0.0], [9.0, 10.0, 0.0]], speeds=[1.0, 1.0])
     actions = greedy_actions(env)
-    # Drone 0 heads for person 0's front (+x), drone 1 for person 1 (+y, drone-left).
-    assert actions[0, 0, 0] == 1.0
-    assert actions[0, 1, 1] == 1.0
+    # Drone 0 claims first: straight for person 0's front (13.25, 10), 5.25 m ahead, to
+    # turn round to face it; drone 1 for person 1's front at (13.25, 25), its offset
+    # shrunk into the 10 m box.
+    np.testing.assert_allclose(actions[0, 0], [0.525, 0.0, 1.0], atol=1e-12)
+    np.testing.assert_allclose(actions[0, 1, :2], [4.25 / 15.0, 1.0], atol=1e-12)
+    # What tells them apart in their observations: drone 1 sees drone 0 claim first.
+    obs = env.observe()
+    np.testing.assert_array_equal(obs.physical[0, :, -1, 6:], [[1, 0], [1, 1]])
     target = np.array([10.0 + 0.25 + GREEDY_STANDOFF_M, 10.0])
     env.step(actions)
-    assert np.linalg.norm(env.drone_pose[0, 0, :2] - target) < np.linalg.norm(
-        np.array([8.0, 10.0]) - target)
+    np.testing.assert_allclose(env.drone_pose[0, 0, :2], [8.5, 10.0], atol=1e-12)
+    assert np.linalg.norm(env.drone_pose[0, 0, :2] - target) == pytest.approx(
+        np.linalg.norm(np.array([8.0, 10.0]) - target) - config.move_m)
+
+
+def test_greedy_actions_reproduce_the_greedy_viewpoints_within_reach():
+    env = TrainingEnv(EnvConfig(persons=(4, 8), drones=2), 16, seed=5)
+    env.reset()
+    for _ in range(30):
+        env.step(greedy_actions(env))
+    views, _ = greedy_viewpoints(env.drone_pose, env.person_xy, env.person_velocity,
+                                 env.person_mask & ~env.classified(), lead_s=0.25,
+                                 orbit_step_rad=env.config.move_m / GREEDY_STANDOFF_M)
+    back = action_to_viewpoint(env.drone_pose, greedy_actions(env))
+    local = to_drone_frame((views[..., :2] - env.drone_pose[..., :2])[..., None, :],
+                           env.drone_pose[..., 2])[..., 0, :]
+    near = np.abs(local).max(axis=-1) <= 10.0
+    assert near.any() and (~near).any()
+    np.testing.assert_allclose(back[near], views[near], atol=1e-9)
+    # Beyond reach: a point on the way (the same bearing), the same yaw.
+    bearing = np.arctan2(*(views - env.drone_pose)[..., 1::-1].transpose(2, 0, 1))
+    bearing_back = np.arctan2(*(back - env.drone_pose)[..., 1::-1].transpose(2, 0, 1))
+    np.testing.assert_allclose(np.angle(np.exp(1j * (bearing_back - bearing)))[~near], 0.0,
+                               atol=1e-9)
+    np.testing.assert_allclose(back[~near, 2], views[~near, 2], atol=1e-9)
