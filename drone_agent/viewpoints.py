@@ -58,9 +58,12 @@ class ViewpointChooser:
     its tracker's estimates and the shared beliefs (section 5.2).  No I/O: the in-process
     fleet and the drone agent on the mesh call the same :meth:`choose`.
 
-    ``policy``: one of :data:`POLICIES`; "learned" needs ``weights`` (a state_dict from
-    `ommatidia train-policy`).  Every drone of a team computes the greedy claims of all
-    drones, in drone-id order, from the same beliefs, and flies its own row."""
+    ``policy``: one of :data:`POLICIES`; "learned" loads ``weights`` (a state_dict from
+    `ommatidia train-policy`), by default the package's own
+    (:data:`drone_agent.policy.DEFAULT_WEIGHTS`).  Every drone of a team computes the
+    greedy claims of all drones, in drone-id order, from the same beliefs, and flies its
+    own row; the learned policy's viewpoint (up to 10 m away, the same reading as in
+    training) goes to the MPC as greedy's does."""
 
     def __init__(self, site: Site, drone_id: str, team: list[str], policy: str = "greedy",
                  weights=None):
@@ -73,10 +76,8 @@ class ViewpointChooser:
         self.hover = centre_viewpoints(site, sorted(team))[drone_id]
         self.network = None
         if policy == "learned":
-            from .policy import load_policy
-            if weights is None:
-                raise PolicyError("the learned policy needs its weights file (written by "
-                                  "`ommatidia train-policy`)")
+            from .policy import DEFAULT_WEIGHTS, load_policy
+            weights = DEFAULT_WEIGHTS if weights is None else weights
             try:
                 self.network = load_policy(weights)
             except FileNotFoundError:
@@ -108,6 +109,7 @@ class ViewpointChooser:
         else:
             others = np.delete(all_poses, me, axis=0)
             obs = encode_observation(person_xy, person_velocity, belief, latest,
-                                     all_poses[me], other_drone_poses=others)
+                                     all_poses[me], other_drone_poses=others,
+                                     other_drone_first=np.arange(len(self.team) - 1) < me)
             view = recommend_viewpoint(self.network, obs, all_poses[me])
         return np.array([view[0], view[1], self.height, np.degrees(view[2])])

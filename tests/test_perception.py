@@ -41,6 +41,20 @@ def test_learned_policy_flies_from_a_weights_file(tmp_path):
     assert max(rec.drones["distance_to_viewpoint_m"].values()) < 10.0
 
 
+def test_learned_policy_defaults_to_the_shipped_weights():
+    from drone_agent.policy import DEFAULT_WEIGHTS
+    assert DEFAULT_WEIGHTS.stat().st_size < 1_000_000
+    chooser = ViewpointChooser(SITE, "drone1", ["drone1", "drone2"], "learned")
+    assert (chooser.network.width, chooser.network.heads) == (128, 4)
+    poses = {"drone1": np.array([10.0, 5.0, 0.0]), "drone2": np.array([80.0, 20.0, 0.0])}
+    people = np.array([[14.0, 2.5], [60.0, 24.0]])
+    view = chooser.choose(poses, people, np.array([[-1.0, 0.0], [1.0, 0.0]]),
+                          np.full((2, 6), 1 / 6), np.full((2, 6), 1 / 6))
+    # Within reach of the drone (the 10 m box) and at its flight height.
+    assert np.abs(view[:2] - poses["drone1"][:2]).max() <= 10.0 + 1e-9
+    assert view[2] == chooser.height
+
+
 def test_bad_policy_arguments_are_clear_errors(tmp_path, capsys):
     with pytest.raises(PolicyError, match="one of hover, greedy, learned"):
         ViewpointChooser(SITE, "drone1", ["drone1"], "random")
@@ -49,9 +63,6 @@ def test_bad_policy_arguments_are_clear_errors(tmp_path, capsys):
     assert main(["run", "street-busy", "--drones", "2", "--policy", "learned", "--weights",
                  str(bad), "--frames", "2", "--quiet"]) == 2
     assert f"policy weights {bad}: not a viewpoint policy's state_dict" in capsys.readouterr().err
-    assert main(["run", "street-busy", "--drones", "2", "--policy", "learned",
-                 "--frames", "2", "--quiet"]) == 2
-    assert "needs its weights file" in capsys.readouterr().err
     assert main(["report", "--seeds", "1", "--scenes", "street-busy", "--drones", "2",
                  "--policy", "greedy,learned"]) == 2
     assert "learned cannot run in a report" in capsys.readouterr().err
