@@ -15,8 +15,7 @@ import math
 
 import numpy as np
 
-from .policy import (ACTION_DIM, VIEWPOINT_REACH_M, EncodedObservation, ViewpointPolicy,
-                     action_to_viewpoint)
+from .policy import ACTION_DIM, EncodedObservation, ViewpointPolicy, action_to_viewpoint
 
 #: torch.nn.LayerNorm's default epsilon.
 LAYER_NORM_EPS = 1e-5
@@ -87,7 +86,7 @@ class NumpyActor:
         e2 = self._block_out("actor.pooling", pooled.reshape(b, h * d))
         return self._affine("action_head", e2)[:, :ACTION_DIM]
 
-    def recommend_viewpoint(self, obs: EncodedObservation, drone_pose: np.ndarray,
-                            reach_m: float = VIEWPOINT_REACH_M) -> np.ndarray:
+    def recommend_viewpoint(self, obs: EncodedObservation, drone_pose: np.ndarray
+                            ) -> np.ndarray:
         """One decision, as :func:`drone_agent.policy.recommend_viewpoint` with torch."""
-        return action_to_viewpoint(drone_pose, self.mean_action(obs)[0], reach_m)
+        return action_to_viewpoint(drone_pose, self.mean_action(obs)[0])

@@ -60,9 +60,12 @@ class ViewpointChooser:
     its tracker's estimates and the shared beliefs (section 5.2).  No I/O: the in-process
     fleet and the drone agent on the mesh call the same :meth:`choose`.
 
-    ``policy``: one of :data:`POLICIES`; "learned" needs ``weights`` (a state_dict from
-    `ommatidia train-policy`).  Every drone of a team computes the greedy claims of all
-    drones, in drone-id order, from the same beliefs, and flies its own row."""
+    ``policy``: one of :data:`POLICIES`; "learned" loads ``weights`` (a state_dict from
+    `ommatidia train-policy`), by default the package's own
+    (:data:`drone_agent.policy.DEFAULT_WEIGHTS`).  Every drone of a team computes the
+    greedy claims of all drones, in drone-id order, from the same beliefs, and flies its
+    own row; the learned policy's viewpoint (up to 10 m away, the same reading as in
+    training) goes to the MPC as greedy's does."""
 
     def __init__(self, site: Site, drone_id: str, team: list[str], policy: str = "greedy",
                  weights=None):
@@ -79,9 +82,7 @@ class ViewpointChooser:
             from . import policy as network_policy
             from .actor_numpy import NumpyActor
             self._network_policy = network_policy
-            if weights is None:
-                raise PolicyError("the learned policy needs its weights file (written by "
-                                  "`ommatidia train-policy`)")
+            weights = network_policy.DEFAULT_WEIGHTS if weights is None else weights
             try:
                 # decisions run the numpy actor: the same numbers, a fraction of the time
                 self.actor = NumpyActor(network_policy.load_policy(weights))
@@ -121,8 +122,8 @@ class ViewpointChooser:
             view = views[me]
         else:
             others = np.delete(all_poses, me, axis=0)
-            network_policy = self._network_policy
-            obs = network_policy.encode_observation(person_xy, person_velocity, belief, latest,
-                                                    all_poses[me], other_drone_poses=others)
+            obs = self._network_policy.encode_observation(
+                person_xy, person_velocity, belief, latest, all_poses[me],
+                other_drone_poses=others, other_drone_first=np.arange(len(flying) - 1) < me)
             view = self.actor.recommend_viewpoint(obs, all_poses[me])
         return np.array([view[0], view[1], self.height, np.degrees(view[2])])
