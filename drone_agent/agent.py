@@ -32,6 +32,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -44,7 +45,7 @@ from sim_bridge.vehicle import (Geofence, ned_to_site, ned_velocity_to_site, ned
 from .flight import FlightError, FlightLink
 from .pilot import Pilot, reached
 from .sharing import SharedBeliefs
-from .viewpoints import ViewpointChooser, centre_viewpoints
+from .viewpoints import DEFAULT_POLICY, ViewpointChooser, centre_viewpoints, check_policy
 
 #: No viewpoint recommendation for this long: hold (the issue's failsafe).
 VIEWPOINT_TIMEOUT_S = 1.0
@@ -246,7 +247,7 @@ class Viewpoints:
 
 def run_drone(site: Site, drone_id: str, url: str, settings: MeshSettings | None,
               viewpoint: np.ndarray | None, on_exit: str = "land", viewpoints: str = "own",
-              policy: str = "greedy", weights=None, freeze_at: float | None = None,
+              policy: str = DEFAULT_POLICY, weights=None, freeze_at: float | None = None,
               deadline_ms: float = 100.0, health_timeout_s: float = 120.0) -> int:
     """The whole drone process: ``viewpoint`` given -> `--goto` (no mesh); otherwise fly
     the viewpoints (``viewpoints``: "own", chosen by ``policy``, or "mesh") and track and
@@ -255,9 +256,14 @@ def run_drone(site: Site, drone_id: str, url: str, settings: MeshSettings | None
 
     stop = Stop()
     team = [d.id for d in site.drones]
-    # before taking off: a bad policy or weights file is an error on the ground
-    chooser = (ViewpointChooser(site, drone_id, team, policy, weights)
-               if viewpoint is None and viewpoints == "own" and policy != "hover" else None)
+    chooser = None
+    if viewpoint is None and viewpoints == "own" and policy != "hover":
+        # a bad name or a missing file is an error on the ground; the network (torch
+        # takes seconds to import) loads while the drone takes off
+        check_policy(policy, weights)
+        loading = ThreadPoolExecutor(1, thread_name_prefix=f"{drone_id} policy")
+        chooser = loading.submit(ViewpointChooser, site, drone_id, team, policy, weights)
+        loading.shutdown(wait=False)
     if viewpoint is not None:
         check_in_fence(Geofence.for_site(site.bounds, site.flight), viewpoint)
     link = FlightLink(url, on_link_change=lambda ok: say(
@@ -269,6 +275,8 @@ def run_drone(site: Site, drone_id: str, url: str, settings: MeshSettings | None
             goto(flight, viewpoint, stop=stop)
             say(f"{drone_id}: reached {viewpoint.tolist()}")
             return 0
+        if chooser is not None:
+            chooser = chooser.result()  # a file that is not a policy raises PolicyError
         views = Viewpoints(site, drone_id, rule=viewpoints == "own" and policy == "hover")
         shared = SharedBeliefs(drone_id, site.classifier_params().classes,
                                [d for d in team if d != drone_id], freeze_at)

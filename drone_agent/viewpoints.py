@@ -10,6 +10,8 @@ puts the whole length of a street like ours in some drone's view, back to back.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from drone_agent.beliefs import CLASSIFIED_THRESHOLD
@@ -48,11 +50,24 @@ class PolicyError(ValueError):
 #: How a drone chooses where to look (issue 7): the centre-hover rule, the greedy
 #: baseline, or the learned policy of eq. (11)-(12).
 POLICIES = ("hover", "greedy", "learned")
+#: What drones fly unless told otherwise: the learned policy with the shipped weights
+#: (issue 7), which beats the greedy baseline on street-busy (README).
+DEFAULT_POLICY = "learned"
 
 #: The greedy drone circles a standing person at the training environment's pace (NOTES:
 #: 2 m/s), so that one decision period's step round the circle is what it was trained
 #: and measured with.
 ORBIT_SPEED_M_S = 2.0
+
+
+def check_policy(policy: str, weights=None) -> None:
+    """What can be checked of a policy without loading it: the name, and that a weights
+    file given exists (a drone checks this on the ground, then loads the network while
+    it takes off)."""
+    if policy not in POLICIES:
+        raise PolicyError(f"policy must be one of {', '.join(POLICIES)}, got {policy!r}")
+    if weights is not None and not Path(weights).is_file():
+        raise PolicyError(f"policy weights {weights}: no such file")
 
 
 class ViewpointChooser:
@@ -67,10 +82,10 @@ class ViewpointChooser:
     own row; the learned policy's viewpoint (up to 10 m away, the same reading as in
     training) goes to the MPC as greedy's does."""
 
-    def __init__(self, site: Site, drone_id: str, team: list[str], policy: str = "greedy",
+    def __init__(self, site: Site, drone_id: str, team: list[str],
+                 policy: str = DEFAULT_POLICY,
                  weights=None):
-        if policy not in POLICIES:
-            raise PolicyError(f"policy must be one of {', '.join(POLICIES)}, got {policy!r}")
+        check_policy(policy, weights)
         if drone_id not in team:
             raise ValueError(f"{drone_id!r} is not one of the team {team}")
         self.drone_id, self.team, self.policy = drone_id, sorted(team), policy
@@ -86,8 +101,6 @@ class ViewpointChooser:
             try:
                 # decisions run the numpy actor: the same numbers, a fraction of the time
                 self.actor = NumpyActor(network_policy.load_policy(weights))
-            except FileNotFoundError:
-                raise PolicyError(f"policy weights {weights}: no such file") from None
             except Exception as err:  # noqa: BLE001 - torch raises many kinds for a bad file
                 raise PolicyError(f"policy weights {weights}: not a viewpoint policy's "
                                   f"state_dict ({type(err).__name__}: "

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from drone_agent.beliefs import CLASSIFIED_THRESHOLD
-from drone_agent.viewpoints import POLICIES, PolicyError, ViewpointChooser
+from drone_agent.viewpoints import DEFAULT_POLICY, POLICIES, PolicyError, ViewpointChooser
 from sim_bridge.site import SiteError, load_site
 
 from .mesh import MeshError
@@ -151,7 +151,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     mavlink = None if args.no_drones or not site.drones else MavlinkSettings(
         args.autopilot, args.mavlink_base_port, args.mavlink_host)
     return run_sim(site, args.seed, args.frames, _settings(args, site), args.wait_agents,
-                   args.step_timeout, args.realtime, mavlink=mavlink)
+                   args.step_timeout, args.realtime, mavlink=mavlink,
+                   await_agents=tuple(a for a in (args.wait_for or "").split(",") if a))
 
 
 def cmd_camera(args: argparse.Namespace) -> int:
@@ -308,9 +309,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Hybrid camera networks: distributed multi-target tracking.")
     sub = parser.add_subparsers(dest="command")
     def policy_flags(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--policy", choices=POLICIES, default="greedy",
+        p.add_argument("--policy", choices=POLICIES, default=DEFAULT_POLICY,
                        help="where the drones fly: hover over the scene centre, the greedy "
-                            "baseline (default) or the learned policy (the shipped weights, "
+                            "baseline or the learned policy (default: the shipped weights, "
                             "or --weights)")
         p.add_argument("--weights", metavar="PATH", default=None,
                        help="the learned policy's weights (from `ommatidia train-policy`)")
@@ -367,6 +368,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--frames", type=_positive, default=None)
     sim.add_argument("--wait-agents", type=float, default=60.0, metavar="S",
                      help="seconds to wait for every agent before starting")
+    sim.add_argument("--wait-for", metavar="ID[,ID...]",
+                     help="also wait for these agents (e.g. the drones) before the first "
+                          "frame")
     sim.add_argument("--step-timeout", type=float, default=5.0, metavar="S",
                      help="frame-synchronous: seconds to wait for every camera per frame")
     sim.add_argument("--realtime", action="store_true",
@@ -430,7 +434,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--idle-timeout", type=float, default=120.0, metavar="S",
                           help="score what arrived if nothing new comes for this long")
     evaluate.add_argument("--quiet", action="store_true")
-    evaluate.add_argument("--policy", choices=POLICIES, default="greedy",
+    evaluate.add_argument("--policy", choices=POLICIES, default=DEFAULT_POLICY,
                           help="what the drones fly, for the JSON's classification label")
     baseline_flag(evaluate)
     mesh_flags(evaluate)
@@ -496,7 +500,7 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--drones", type=_integer_at_least(0), default=0, metavar="N",
                      help="also run collaborative with N drones flying, on the scenes "
                           "that have them")
-    rep.add_argument("--policy", default="greedy", metavar="P[,P...]",
+    rep.add_argument("--policy", default=DEFAULT_POLICY, metavar="P[,P...]",
                      help="the drones' viewpoint rule(s) for the drone rows: hover, greedy "
                           "(default greedy; one row per rule)")
     rep.add_argument("--static-baseline", action="store_true",

@@ -23,6 +23,7 @@ from collections import defaultdict
 import numpy as np
 
 from camera_agent.manager import TrackEstimates
+from drone_agent.viewpoints import DEFAULT_POLICY
 from protocol import (ProtocolError, decode_control, decode_estimates, decode_truth,
                       estimates_origin, keys, tracker_count)
 from sim_bridge.publisher import EVALUATOR_ID
@@ -48,7 +49,7 @@ def _empty() -> TrackEstimates:
 
 class MeshEvaluator:
     def __init__(self, site: Site, settings: MeshSettings, progress=None,
-                 policy: str = "greedy"):
+                 policy: str = DEFAULT_POLICY):
         """``policy``: what the drones fly ("static" for the static baseline), the label
         of the JSON's classification."""
         self.site, self.settings, self.progress = site, settings, progress

@@ -14,7 +14,7 @@ import numpy as np
 
 from camera_agent.manager import CameraTracker, TrackEstimates
 from drone_agent.sharing import SharedBeliefs
-from drone_agent.viewpoints import ViewpointChooser
+from drone_agent.viewpoints import DEFAULT_POLICY, ViewpointChooser
 from sim_bridge.sensor import SensorFrame
 from sim_bridge.site import Site
 from sim_bridge.walkers import GroundTruth
@@ -30,7 +30,7 @@ class InProcessPerception:
     ``freeze_at``: the belief update rule (see :class:`drone_agent.beliefs.BeliefTable`).
     """
 
-    def __init__(self, site: Site, classifiers: list[str], policy: str = "greedy",
+    def __init__(self, site: Site, classifiers: list[str], policy: str = DEFAULT_POLICY,
                  share_with: dict[str, list[str]] | None = None,
                  freeze_at: float | None = None, weights=None):
         classes = site.classifier_params().classes

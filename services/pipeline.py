@@ -15,6 +15,7 @@ from typing import Callable
 
 from camera_agent.manager import CameraTracker, CentralTracker
 from camera_agent.tracks import TrackerConfig
+from drone_agent.viewpoints import DEFAULT_POLICY
 from protocol import decode, encode
 from sim_bridge.site import Site
 from sim_bridge.world import World
@@ -60,7 +61,7 @@ class RunRecord:
 def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
               frames: int | None = None, config: TrackerConfig | None = None,
               progress: Callable[[int, int], None] | None = None,
-              drones: int = 0, policy: str = "greedy", weights=None,
+              drones: int = 0, policy: str = DEFAULT_POLICY, weights=None,
               freeze_at: float | None = None, static_baseline: bool = False) -> RunRecord:
     """Run one sequence end to end and score it (image plane per camera, ground plane
     for the network).  ``drones``: how many of the site's drones fly (in-process

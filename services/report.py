@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from drone_agent.viewpoints import DEFAULT_POLICY
 from sim_bridge.site import load_site
 
 from .pipeline import MODES, run_scene
@@ -52,7 +53,7 @@ STATIC = "static"
 
 
 def run_grid(scenes, modes, seeds, jobs: int = 2, progress=None, drones: int = 0,
-             on_result=None, policies=("greedy",), static_baseline: bool = False
+             on_result=None, policies=(DEFAULT_POLICY,), static_baseline: bool = False
              ) -> tuple[list[dict], list[str]]:
     """Every scene x mode x seed; with ``drones``, also collaborative with that many
     drones flying under each of ``policies`` on the scenes that have them; with
@@ -162,7 +163,7 @@ def markdown(summary: dict) -> str:
 
 
 def main_report(seeds: int, jobs: int, json_path: str | None, scenes=SEQUENCES,
-                drones: int = 0, policies=("greedy",), static_baseline: bool = False
+                drones: int = 0, policies=(DEFAULT_POLICY,), static_baseline: bool = False
                 ) -> tuple[str, bool]:
     """The results table (and the failed runs, if any) and whether every run succeeded."""
     from .cli import Progress

@@ -20,6 +20,7 @@ import sys
 import time
 from dataclasses import dataclass
 
+from drone_agent.viewpoints import DEFAULT_POLICY
 from sim_bridge.site import Site
 
 from .mesh import say
@@ -32,7 +33,7 @@ class Perception:
     """How the run classifies (issue 7): the drones' ``policy`` and ``weights``, whether
     beliefs freeze at 0.95, or the ``static_baseline`` instead of drones."""
 
-    policy: str = "greedy"
+    policy: str = DEFAULT_POLICY
     weights: str | None = None
     freeze_beliefs: bool = False
     static_baseline: bool = False
@@ -161,7 +162,8 @@ def up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | N
             sim_args += ["--frames", str(frames)]
         if drones:
             base = free_port_block(len(site.drones), 10)
-            sim_args += ["--autopilot", "ardupilot", "--mavlink-base-port", str(base)]
+            sim_args += ["--autopilot", "ardupilot", "--mavlink-base-port", str(base),
+                         "--wait-for", ",".join(d.id for d in site.drones[:drones])]
             for i, drone in enumerate(site.drones[:drones]):
                 mesh.start(drone.id, "drone", scene, "--id", drone.id, "--mavlink",
                            f"tcp:127.0.0.1:{base + 10 * i}", "--deadline-ms", str(deadline_ms),

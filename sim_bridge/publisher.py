@@ -80,7 +80,12 @@ class MavlinkSettings:
 
 def run_sim(site: Site, seed: int, frames: int | None, settings: MeshSettings,
             wait_agents_s: float = 60.0, step_timeout_s: float = 5.0, realtime: bool = False,
-            stop: Stop | None = None, mavlink: MavlinkSettings | None = None) -> int:
+            stop: Stop | None = None, mavlink: MavlinkSettings | None = None,
+            await_agents: tuple[str, ...] = ()) -> int:
+    """Serve one sequence.  Before the first frame it waits up to ``wait_agents_s`` for
+    every camera agent, the evaluator and ``await_agents`` (e.g. the drone agents: a
+    drone's agent goes live once it has taken off, so a sequence that waits for it
+    starts with the drones in the air, as `ommatidia run`'s do)."""
     stop = stop or Stop()
     sys.setswitchinterval(0.0005)  # see camera_agent.agent: samples arrive on other threads
     drones = [d.id for d in site.drones] if mavlink is not None else []
@@ -98,7 +103,7 @@ def run_sim(site: Site, seed: int, frames: int | None, settings: MeshSettings,
             for d, port in autopilots.ports.items()))
     try:
         return _serve(site, world, name, cams, settings, wait_agents_s, step_timeout_s,
-                      realtime, stop, seed, autopilots)
+                      realtime, stop, seed, autopilots, set(await_agents))
     finally:
         if autopilots is not None:
             autopilots.stop()
@@ -123,7 +128,7 @@ def _drone_cameras(site: Site, autopilots: AutopilotFleet | None) -> dict:
 
 
 def _serve(site, world, name, cams, settings, wait_agents_s, step_timeout_s, realtime, stop,
-           seed, autopilots) -> int:
+           seed, autopilots, awaited: set[str]) -> int:
     session = open_session(settings)
     reported: dict[int, set[str]] = {}
     latencies: list[float] = []  # publish -> last camera's fused report, per frame
@@ -157,7 +162,8 @@ def _serve(site, world, name, cams, settings, wait_agents_s, step_timeout_s, rea
         pub_truth = session.declare_publisher(keys.truth(name))
         pub_control = session.declare_publisher(keys.control(name))
         declared += [*pubs.values(), pub_truth, pub_control]
-        missing = wait_for_agents(session, name, set(cams) | {EVALUATOR_ID}, wait_agents_s, stop)
+        missing = wait_for_agents(session, name, set(cams) | {EVALUATOR_ID} | awaited,
+                                  wait_agents_s, stop)
         if missing:
             say(f"sim: starting without {', '.join(sorted(missing))} (not up after "
                 f"{wait_agents_s:.0f} s)")

@@ -98,7 +98,8 @@ def test_up_static_baseline_reproduces_run_with_its_classification(tmp_path):
 
 def test_up_flies_drones_that_join_the_tracking(tmp_path):
     # the simulator serves both drones' autopilots; two `ommatidia drone` processes take
-    # off and track on the mesh while the sequence runs (no faster than real time)
+    # off and track on the mesh while the sequence runs (no faster than real time); the
+    # sequence starts once both are up, so they report every frame
     mesh = subprocess.run([sys.executable, "-m", "services.cli", "up", "street-busy",
                            "--drones", "2", "--frames", "24", "--json",
                            str(tmp_path / "up.json")],
@@ -108,11 +109,12 @@ def test_up_flies_drones_that_join_the_tracking(tmp_path):
     record = json.loads((tmp_path / "up.json").read_text())
     assert record["frames"] == 24 and not record["interrupted"]
     reported = record["drones"]["frames_reported"]
-    assert set(reported) == {"drone1", "drone2"} and min(reported.values()) > 0
+    assert reported == {"drone1": 24, "drone2": 24}
     assert record["tracking"]["ground_plane"]["mota"] > 50.0
-    # they classify on board (greedy by default) and the evaluator scores their beliefs
+    # they classify on board (the learned policy by default) and the evaluator scores
+    # their beliefs
     c = record["classification"]
-    assert c["policy"] == "greedy" and set(c["per_camera"]) == {"drone1", "drone2"}
+    assert c["policy"] == "learned" and set(c["per_camera"]) == {"drone1", "drone2"}
     assert 0 <= c["p"] <= c["tc"] <= 100
 
 

@@ -45,7 +45,7 @@ def test_learned_policy_defaults_to_the_shipped_weights():
     from drone_agent.policy import DEFAULT_WEIGHTS
     assert DEFAULT_WEIGHTS.stat().st_size < 1_000_000
     chooser = ViewpointChooser(SITE, "drone1", ["drone1", "drone2"], "learned")
-    assert (chooser.network.width, chooser.network.heads) == (128, 4)
+    assert (chooser.actor.heads, chooser.actor.d_head) == (4, 32)  # width 128
     poses = {"drone1": np.array([10.0, 5.0, 0.0]), "drone2": np.array([80.0, 20.0, 0.0])}
     people = np.array([[14.0, 2.5], [60.0, 24.0]])
     view = chooser.choose(poses, people, np.array([[-1.0, 0.0], [1.0, 0.0]]),
@@ -77,7 +77,7 @@ def test_run_json_has_the_classification(tmp_path):
     assert main(["run", "street-busy", "--drones", "2", "--frames", "8", "--quiet",
                  "--json", str(out), "--plot", "none"]) == 0
     c = json.loads(out.read_text())["classification"]
-    assert c["policy"] == "greedy" and {"tc", "p", "time_to_all_s"} <= set(c)
+    assert c["policy"] == "learned" and {"tc", "p", "time_to_all_s"} <= set(c)
     # a static-only run classifies nothing and says nothing about it
     assert main(["run", "street-busy", "--frames", "2", "--quiet", "--json", str(out),
                  "--plot", "none"]) == 0
