@@ -7,19 +7,11 @@ import torch
 
 from drone_agent.imitation import ImitationConfig, clone
 from drone_agent.ppo import evaluate, policy_actor
-from drone_agent.training_env import EnvConfig, greedy_actions
-
-#: One drone, one walking person in a 10 m x 10 m yard: greedy is learnable in seconds.
-TINY = EnvConfig(arena_m=(10.0, 10.0), persons=(1, 1), drones=1, horizon=60,
-                 static_fraction=0.0)
+from drone_agent.training_env import greedy_actions
+from tiny_training import TINY, one_thread  # noqa: F401 (autouse: one torch thread)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+
 
 
 def test_cloning_drives_the_imitation_error_down_and_plays_like_greedy(tmp_path):

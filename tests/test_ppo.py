@@ -16,22 +16,13 @@ from drone_agent.ppo import (
     policy_actor,
     train,
 )
-from drone_agent.training_env import EnvConfig
+from tiny_training import TINY, one_thread  # noqa: F401 (autouse: one torch thread)
 
-#: One drone, one walking person in a 10 m x 10 m yard, 60 steps: learnable in seconds.
-TINY = EnvConfig(arena_m=(10.0, 10.0), persons=(1, 1), drones=1, horizon=60,
-                 static_fraction=0.0)
+#: PPO on the tiny task: learnable in seconds.
 TINY_PPO = PPOConfig(num_envs=16, rollout_steps=32, epochs=4, minibatch=256, lr=1e-3,
                      width=32, heads=2, env=TINY, curriculum=((0.0, 1, 1),))
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Small matrices: more threads only contend (the test machine has 2 shared cores)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def test_gae_hand_checked():
