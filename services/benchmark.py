@@ -81,9 +81,10 @@ def report(scene: str = "street-busy", frames: int | None = None, seed: int = 0)
 
 def chain_site(cameras: int, directory: Path) -> Path:
     """A street-busy variant with ``cameras`` cameras in a chain (the street's three
-    poses repeated), for scaling the mesh."""
+    poses repeated), for scaling the mesh.  It has no static-baseline cameras: theirs
+    are ids of the chain's."""
     base = load_site("street-busy")
-    lines = ['base = "street-busy"', f'name = "street-{cameras}cams"',
+    lines = ['base = "street-busy"', f'name = "street-{cameras}cams"', "baseline_cameras = []",
              "graph = [" + ", ".join(f'["cam{i}", "cam{i + 1}"]' for i in range(1, cameras))
              + "]"]
     for i in range(cameras):
