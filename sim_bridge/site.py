@@ -131,8 +131,21 @@ class PedestrianSpec(_Strict):
 
     count: Annotated[int, Field(ge=0)] | None = None
     trajectory_file: str | None = Field(
-        None, description="CSV with header frame,id,x,y at the site's frame rate, path "
-                          "relative to the site file's folder")
+        None, description="recorded trajectories, path relative to the site file's "
+                          "folder; format by trajectory_format")
+    trajectory_format: Literal["csv", "obsmat"] = Field(
+        "csv", description="csv: header frame,id,x,y, frames at the site's frame rate; "
+                           "obsmat: ETH / UCY obsmat.txt (frame id x z y vx vz vy), rows "
+                           "at trajectory_rate_hz")
+    trajectory_rate_hz: PositiveFloat = Field(
+        2.5, description="obsmat: how often the people were annotated (ETH and UCY: "
+                         "2.5 Hz); the frame-number step between annotations is read "
+                         "from the file")
+    trajectory_offset: tuple[float, float] = Field(
+        (0.0, 0.0), description="recorded positions are rotated by "
+                                "trajectory_rotation_deg about the origin, then moved by "
+                                "this (x, y), m")
+    trajectory_rotation_deg: float = 0.0
     speed_mean: PositiveFloat = Field(1.3, description="mean desired walking speed, m/s")
     speed_std: NonNegativeFloat = Field(0.15, description="std of the desired speed, m/s")
     radius: PositiveFloat = Field(0.3, description="body cylinder radius, m")
@@ -148,6 +161,10 @@ class PedestrianSpec(_Strict):
             raise ValueError("give exactly one of 'count' and 'trajectory_file'")
         if self.height_min > self.height_max:
             raise ValueError("need height_min <= height_max")
+        placing = sorted(k for k in self.model_fields_set if k.startswith("trajectory_")
+                         and k != "trajectory_file")
+        if self.trajectory_file is None and placing:
+            raise ValueError(f"{', '.join(placing)} need a trajectory_file")
         if self.trajectory_file is not None:
             root = Path((info.context or {}).get("root", "."))
             if not (root / self.trajectory_file).is_file():

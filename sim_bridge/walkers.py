@@ -1,4 +1,4 @@
-"""Pedestrians: social-force walkers on the site's waypoint graph, or a replayed CSV.
+"""Pedestrians: social-force walkers on the site's waypoint graph, or recorded trajectories.
 
 Both sources have the same interface: ``step()`` returns the :class:`GroundTruth` of the
 next frame (the first call gives frame 0).  People are vertical cylinders (base centre on
@@ -14,6 +14,7 @@ fixed substeps between frames.  Everything is vectorized over people, so a 60-pe
 from __future__ import annotations
 
 import csv
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -249,12 +250,16 @@ class Walkers:
 
 
 class TrajectoryReplay:
-    """Pedestrians replayed from a CSV ``frame,id,x,y`` at the site's frame rate.
+    """Pedestrians replayed from recorded trajectories at the site's frame rate.
 
-    Positions are linearly interpolated between the rows of each id (a person exists
-    from its first to its last row), velocities are central differences and headings
-    follow the velocity (held while standing still).  Heights and classes are random
-    by the generator, as the file only has positions.
+    Two formats (``[pedestrians] trajectory_format``): a CSV ``frame,id,x,y`` whose frames
+    are the site's, or the ETH / UCY ``obsmat.txt`` (:func:`read_obsmat`), annotated at
+    ``trajectory_rate_hz`` and resampled here.  Recorded positions are placed in the
+    site by ``trajectory_rotation_deg`` and ``trajectory_offset``.  Positions are
+    linearly interpolated between the rows of each id (a person exists from its first to
+    its last row), velocities are central differences and headings follow the velocity
+    (held while standing still).  Heights and classes are random by the generator, as
+    the files only have positions.
     """
 
     HEADER = ["frame", "id", "x", "y"]
@@ -263,10 +268,16 @@ class TrajectoryReplay:
         path = site.trajectory_path()
         if path is None:
             raise ValueError("site has simulated pedestrians; use Walkers")
+        spec = site.pedestrians
         self.frame_dt = 1.0 / site.frame_rate_hz
-        frames, ids, xy = self._read(path)
+        if spec.trajectory_format == "obsmat":
+            seconds, ids, xy = read_obsmat(path, spec.trajectory_rate_hz)
+            frames = seconds * site.frame_rate_hz
+        else:
+            frames, ids, xy = self._read(path)
+        xy = placed(xy, spec.trajectory_rotation_deg, spec.trajectory_offset)
         self.person_ids, col = np.unique(ids, return_inverse=True)
-        n, total = len(self.person_ids), int(frames.max()) + 1
+        n, total = len(self.person_ids), int(np.floor(frames.max())) + 1
         self.pos = np.full((total, n, 2), np.nan)
         self.vel = np.zeros((total, n, 2))
         self.heading = np.zeros((total, n))
@@ -275,7 +286,9 @@ class TrajectoryReplay:
             rows = np.flatnonzero(col == j)
             order = rows[np.argsort(frames[rows])]
             f, p = frames[order], xy[order]
-            span = grid[f[0]:f[-1] + 1]
+            span = grid[int(np.ceil(f[0])):int(np.floor(f[-1])) + 1]
+            if not len(span):  # seen only between two of the site's frames
+                continue
             track = np.column_stack([np.interp(span, f, p[:, 0]), np.interp(span, f, p[:, 1])])
             self.pos[span, j] = track
             if len(span) > 1:
@@ -287,7 +300,6 @@ class TrajectoryReplay:
                 last = np.maximum.accumulate(np.where(moving, np.arange(len(span)), -1))
                 first = int(np.argmax(moving)) if moving.any() else 0
                 self.heading[span, j] = angle[np.where(last >= 0, last, first)]
-        spec = site.pedestrians
         self.radii = np.full(n, spec.radius)
         self.heights = rng.uniform(spec.height_min, spec.height_max, n)
         self.classes = rng.integers(0, spec.classes, n).astype(np.int64)
@@ -321,6 +333,44 @@ class TrajectoryReplay:
                            positions=_ground(xy), velocities=vel, headings=heading,
                            radii=self.radii[here], heights=self.heights[here],
                            classes=self.classes[here])
+
+
+def read_obsmat(path: Path, rate_hz: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(seconds since the first annotation, ids, ground xy) of an ETH / UCY ``obsmat.txt``.
+
+    Rows are ``frame id pos_x pos_z pos_y v_x v_z v_y`` (z is up and always 0).  The frame
+    numbers are the video's, one annotation every few of them (6 for ETH, 10 for UCY);
+    that step is the smallest gap between two annotations of one person, and one step is
+    ``1 / rate_hz`` seconds.  The file's velocities are dropped: the replay takes them
+    from the resampled positions, like a CSV's."""
+    try:
+        with warnings.catch_warnings():  # an empty file is refused below, by name
+            warnings.simplefilter("ignore", UserWarning)
+            table = np.loadtxt(path, ndmin=2)
+    except (OSError, ValueError) as exc:
+        raise SiteError(f"{path}: not an obsmat.txt of numbers ({exc})") from None
+    if len(table) == 0:
+        raise SiteError(f"{path}: no rows")
+    if table.shape[1] != 8:
+        raise SiteError(f"{path}: obsmat rows need 8 numbers (frame id x z y vx vz vy), "
+                        f"got {table.shape[1]}")
+    if not np.isfinite(table).all() or (table[:, :2] < 0).any():
+        raise SiteError(f"{path}: frames and ids must be non-negative, positions finite")
+    frames, ids = table[:, 0], table[:, 1].astype(np.int64)
+    order = np.lexsort((frames, ids))
+    gaps = np.diff(frames[order])[np.diff(ids[order]) == 0]
+    gaps = gaps[gaps > 0]
+    step = gaps.min() if len(gaps) else 1.0
+    seconds = (frames - frames.min()) / step / rate_hz
+    return seconds, ids, table[:, [2, 4]]
+
+
+def placed(xy: np.ndarray, rotation_deg: float, offset) -> np.ndarray:
+    """Recorded ground positions (n, 2) put into the site: rotated about the origin by
+    ``rotation_deg`` (counter-clockwise), then moved by ``offset``."""
+    a = np.radians(rotation_deg)
+    turn = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    return xy @ turn.T + np.asarray(offset, dtype=float)
 
 
 def make_pedestrians(site: Site, rng: np.random.Generator) -> Walkers | TrajectoryReplay:

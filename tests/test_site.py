@@ -179,3 +179,8 @@ def test_static_baseline_errors_name_the_site_and_the_key(tmp_path):
     assert_site_error(path, "baseline_cameras", "camera/drone")
     with pytest.raises(SiteError, match="no baseline_cameras, so no static baseline"):
         load_site("street-busy").model_copy(update={"baseline_cameras": []}).static_baseline()
+
+
+def test_placing_a_trajectory_needs_a_trajectory_file(tmp_path):
+    path = street_variant(tmp_path, "[pedestrians]\ncount = 5\ntrajectory_offset = [1.0, 2.0]\n")
+    assert_site_error(path, "pedestrians", "trajectory_offset need a trajectory_file")

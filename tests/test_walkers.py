@@ -1,13 +1,14 @@
 """Pedestrians: realistic speeds, stay on the walkable area, avoid each other, and are
-reproducible by seed; trajectory replay interpolates a CSV."""
+reproducible by seed; trajectory replay interpolates a CSV or an ETH / UCY obsmat.txt."""
 
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from sim_bridge.site import load_site
+from sim_bridge.site import SiteError, load_site
 from sim_bridge.walkers import TrajectoryReplay, Walkers, make_pedestrians
+from shared_data import shared
 
 
 def with_count(name: str, count: int):
@@ -103,3 +104,62 @@ def test_trajectory_replay(tmp_path: Path):
     assert truths[5].ids.size == 0
     again = make_pedestrians(site, np.random.default_rng(0)).step()
     assert again.heights.tolist() == truths[0].heights.tolist()
+
+
+def obsmat_site(tmp_path: Path, rows: str, placing: str = "") -> Path:
+    (tmp_path / "obsmat.txt").write_text(rows)
+    (tmp_path / "eth.toml").write_text(
+        'base = "street"\n[pedestrians]\ntrajectory_file = "obsmat.txt"\n'
+        'trajectory_format = "obsmat"\n' + placing)
+    return tmp_path / "eth.toml"
+
+
+def test_obsmat_is_resampled_to_the_site_rate_and_placed(tmp_path: Path):
+    # id 1 annotated every 6 video frames (0.4 s at 2.5 Hz) walking +1 m per annotation;
+    # id 2 appears one annotation later.  The street runs at 4 Hz: 0.25 s a frame.
+    rows = ("0 1 0.0 0 0.0 2.5 0 0\n6 1 1.0 0 0.0 2.5 0 0\n12 1 2.0 0 0.0 2.5 0 0\n"
+            "6 2 5.0 0 1.0 0 0 0\n12 2 5.0 0 2.0 0 0 0\n")
+    site = load_site(obsmat_site(tmp_path, rows, "trajectory_offset = [40.0, 10.0]\n"
+                                                 "trajectory_rotation_deg = 90.0\n"))
+    replay = make_pedestrians(site, np.random.default_rng(0))
+    truths = [replay.step() for _ in range(5)]
+    assert truths[0].ids.tolist() == [1]
+    assert truths[2].ids.tolist() == [1, 2]  # 0.5 s: after id 2's first annotation (0.4 s)
+    # 0.25 s is 0.625 of the first 0.4 s step: x = 0.625 m, turned 90 degrees to +y
+    assert np.allclose(truths[1].positions[0], [40.0, 10.625, 0.0])
+    assert np.allclose(truths[1].velocities[0], [0.0, 2.5])  # 1 m per 0.4 s, along +y
+    assert truths[1].headings[0] == pytest.approx(np.pi / 2)
+    assert [len(t.ids) for t in truths[3:]] == [2, 0]  # the file ends at 0.8 s
+
+
+def test_ucy_step_of_ten_frames_is_read_from_the_file(tmp_path: Path):
+    rows = "100 3 0.0 0 0.0 0 0 0\n110 3 4.0 0 0.0 0 0 0\n"  # one step = 0.4 s
+    replay = make_pedestrians(load_site(obsmat_site(tmp_path, rows)), np.random.default_rng(0))
+    assert replay.pos.shape[0] == 2  # 0 and 0.25 s; the file ends at 0.4 s
+    assert np.allclose(replay.vel[0, 0], [10.0, 0.0])
+
+
+@pytest.mark.parametrize("rows, reason", [
+    ("", "no rows"),
+    ("1 2 3\n", "need 8 numbers"),
+    ("0 1 a 0 0 0 0 0\n", "not an obsmat.txt of numbers"),
+    ("-6 1 0 0 0 0 0 0\n", "non-negative"),
+])
+def test_a_bad_obsmat_names_the_file(tmp_path: Path, rows, reason):
+    site = load_site(obsmat_site(tmp_path, rows))
+    with pytest.raises(SiteError, match=reason) as info:
+        make_pedestrians(site, np.random.default_rng(0))
+    assert str(tmp_path / "obsmat.txt") in str(info.value)
+
+
+def test_seq_eth_replays_in_the_street_end_to_end(tmp_path: Path):
+    from services.pipeline import run_scene
+    obsmat = shared("trajectories/seq_eth/obsmat.txt")
+    (tmp_path / "eth.toml").write_text(
+        f'base = "street"\n[pedestrians]\ntrajectory_file = "{obsmat}"\n'
+        'trajectory_format = "obsmat"\ntrajectory_offset = [40.0, 6.0]\n')
+    site = load_site(tmp_path / "eth.toml")
+    record = run_scene(site, "collaborative", 0, 160)
+    ground = record.metrics["ground_plane"]
+    assert ground["num_gt"] > 100  # the people of its first 40 s, on the ground plane
+    assert ground["mota"] > 30 and ground["idf1"] > 50
