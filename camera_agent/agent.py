@@ -43,6 +43,12 @@ from .geometry import PinholeCamera
 from .manager import CameraTracker
 
 
+FRAMES_AHEAD_LIMIT = 64
+"""A neighbour's message for a frame this far beyond the agent's own is refused: no
+simulator or clock runs that far ahead of a live agent, and such frames would sit in the
+inbox for ever (a spoofer's "timestamp from the future")."""
+
+
 class CameraAgent:
     def __init__(self, site: Site, camera_id: str, settings: MeshSettings,
                  deadline_ms: float = 100.0, realtime: bool = False, max_age_ms: float = 500.0,
@@ -95,6 +101,11 @@ class CameraAgent:
         if got is None:
             return
         sender, msg = got
+        if msg.frame > self.frame + FRAMES_AHEAD_LIMIT:
+            self.dropped += 1
+            say(f"{self.camera_id}: dropped a message from {sender}: frame {msg.frame} is "
+                f"more than {FRAMES_AHEAD_LIMIT} frames ahead of this agent's {self.frame}")
+            return
         with self._arrived:
             self.received[sender] = self.received.get(sender, 0) + 1
             if msg.frame > self.frame:
@@ -110,7 +121,8 @@ class CameraAgent:
     def _on_belief(self, sample) -> None:
         owner = keys.last_chunk(sample.key_expr)
         try:
-            msg = self.shared.receive(sample.payload.to_bytes(), owner)
+            msg = self.shared.receive(sample.payload.to_bytes(), owner,
+                                      max_frame=self.frame + FRAMES_AHEAD_LIMIT)
         except ProtocolError as err:
             self.dropped += 1
             say(f"{self.camera_id}: dropped a belief from {owner}: {err}")

@@ -55,13 +55,18 @@ class SharedBeliefs:
         return encode_belief(BeliefMessage(sender=self.camera_id, frame=frame, ids=ids,
                                            log_evidence=log_evidence))
 
-    def receive(self, data: bytes, key_owner: str | None = None) -> BeliefMessage:
+    def receive(self, data: bytes, key_owner: str | None = None,
+                max_frame: int | None = None) -> BeliefMessage:
         """Take a peer's evidence; raises :class:`ProtocolError` (and changes nothing)
         for a message that does not decode, comes from no peer or (given the owner of the
-        key it came on) from another sender than the key's owner, or does not fit."""
+        key it came on) from another sender than the key's owner, is for a frame after
+        ``max_frame``, or does not fit."""
         msg = decode_belief(data)
         if key_owner is not None and msg.sender != key_owner:
             raise ProtocolError(f"sender {msg.sender!r} published on {key_owner}'s key")
+        if max_frame is not None and msg.frame > max_frame:
+            raise ProtocolError(f"belief from {msg.sender} for frame {msg.frame}, after the "
+                                f"latest this camera takes ({max_frame})")
         if msg.sender not in self.peers:
             raise ProtocolError(f"belief from {msg.sender!r}, not a peer of "
                                 f"{self.camera_id} ({', '.join(self.peers) or 'none'})")

@@ -260,6 +260,28 @@ def _symmetrized(matrices: np.ndarray, what: str) -> np.ndarray:
     return np.where(bits == bits.swapaxes(-1, -2), matrices, matrices / 2 + transposed / 2)
 
 
+PSD_RTOL = 1e-4
+"""How far below zero an eigenvalue of an information matrix may be, relative to its
+largest, and still count as the float32 rounding of H^T R^-1 H (exactly singular where
+nothing was measured; rounding alone stays near 1e-7)."""
+
+
+def check_semidefinite(matrices: np.ndarray, what: str, *, strict: bool = False) -> None:
+    """Refuse (n, k, k) symmetric matrices that are not positive semi-definite (or, with
+    ``strict``, not positive definite): an information matrix or covariance with a
+    negative eigenvalue is no Gaussian a filter can fuse, whatever its sender meant."""
+    if not matrices.size:
+        return
+    eig = np.linalg.eigvalsh(matrices.astype(np.float64))
+    floor = 0.0 if strict else -PSD_RTOL * np.abs(eig).max(axis=1)
+    bad = np.flatnonzero(eig[:, 0] <= floor if strict else eig[:, 0] < floor)
+    if bad.size:
+        k = int(bad[0])
+        kind = "positive definite" if strict else "positive semi-definite"
+        raise ValueError(f"{what}: matrix {k} is not {kind} (smallest eigenvalue "
+                         f"{eig[k, 0]:.3g}, largest {eig[k, -1]:.3g})")
+
+
 class WireModel(BaseModel):
     """Base of every message: frozen, no extra fields, array fields checked for agreeing
     lengths, and equality that compares arrays by dtype and value."""

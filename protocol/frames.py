@@ -83,6 +83,7 @@ from protocol.fields import (
     PositiveReal,
     Real,
     WireModel,
+    check_semidefinite,
 )
 from protocol.messages import STATE_DIM
 from protocol.wire import MAX_MESSAGE_BYTES, Blob, Dim, Layout, Scalar, WireReader
@@ -196,6 +197,12 @@ class EstimatesMessage(WireModel):
 
     def __len__(self) -> int:
         return int(self.ids.shape[0])
+
+    @field_validator("P")
+    @classmethod
+    def _check_covariance(cls, covariances: np.ndarray) -> np.ndarray:
+        check_semidefinite(covariances, "P", strict=True)
+        return covariances
 
 
 class ControlMessage(WireModel):

@@ -29,6 +29,7 @@ from protocol.fields import (
     WireModel,
     as_int,
     check_schema_version,
+    check_semidefinite,
     float_array,
     readonly,
 )
@@ -95,6 +96,12 @@ class TrackerMessage(WireModel):
         result = as_int(value, info.field_name)
         check_schema_version(result)
         return result
+
+    @field_validator("info_matrices")
+    @classmethod
+    def _check_information(cls, matrices: np.ndarray) -> np.ndarray:
+        check_semidefinite(matrices, "info_matrices")
+        return matrices
 
     @field_validator("lookup", mode="before")
     @classmethod

@@ -232,6 +232,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
               f"actor a drone runs, {ms['torch']:.3f} ms with torch in the same run "
               f"(paper: 5 ms)")
         return 0
+    if args.fuzz:
+        from .fuzz import fuzz_report
+        print(fuzz_report(args.fuzz, Progress("fuzzing", "cases")), flush=True)
+        return 0
     if args.mpc:
         from drone_agent.bench_mpc import main as mpc_benchmark
         mpc_benchmark(["--seeds", "3"])
@@ -474,6 +478,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="latency over the mesh for 3 and 12 camera processes instead")
     bench.add_argument("--policy", action="store_true",
                        help="the viewpoint policy's inference time per decision")
+    bench.add_argument("--fuzz", type=_positive, nargs="?", const=100_000, default=None,
+                       metavar="CASES", help="hostile messages against every wire decoder "
+                                             "(default 100000; needs the test extras)")
     bench.set_defaults(func=cmd_bench)
 
     tp = sub.add_parser("train-policy", help="train the viewpoint policy: clone greedy, "

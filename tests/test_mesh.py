@@ -15,6 +15,7 @@ from protocol import TrackerMessage, encode, keys
 from services.mesh import MeshSettings, open_session, resolve_settings
 from services.status import agent_status
 from services.up import free_port, wait_for_port
+from sim_bridge.site import load_site
 
 
 def ommatidia(*args, env=None, **kw):
@@ -129,9 +130,12 @@ def test_agents_hear_only_their_neighbours_and_survive_bad_bytes(router):
                 msg = TrackerMessage.empty(sender, 0, 0.0)
                 session.put(keys.tracks("street-sparse", sender), encode(msg))
             session.put(keys.tracks("street-sparse", "cam2"), b"\x93garbage")
-            # a message whose sender is not the key's owner is refused too
+            # a message whose sender is not the key's owner is refused too, and one from
+            # the far future (it would sit in the inbox for ever)
             session.put(keys.tracks("street-sparse", "cam2"),
                         encode(TrackerMessage.empty("cam3", 1, 0.25)))
+            session.put(keys.tracks("street-sparse", "cam2"),
+                        encode(TrackerMessage.empty("cam2", 10**9, 0.25)))
             time.sleep(1.0)
             rows = agent_status(session, "street-sparse", 2.0)
         finally:
@@ -139,7 +143,7 @@ def test_agents_hear_only_their_neighbours_and_survive_bad_bytes(router):
         info = next(r for r in rows if r["id"] == "cam1")
         assert info["role"] == "camera" and info["neighbours"] == ["cam2"]
         assert info["received"] == {"cam2": 1}
-        assert info["dropped"] == 2
+        assert info["dropped"] == 3
         assert cam1.poll() is None  # still running
     finally:
         stop(cam1)
@@ -405,3 +409,13 @@ def test_ctrl_c_on_up_scores_what_arrived_and_leaves_no_orphans(tmp_path):
 
     left = [p for p in children if alive(p)]
     assert left == [], f"orphans: {left}"
+
+
+def test_the_mesh_benchmark_measures_a_chain_of_cameras(tmp_path):
+    from services.benchmark import chain_site, mesh_latency
+    site = load_site(chain_site(4, tmp_path))
+    assert [c.id for c in site.cameras] == ["cam1", "cam2", "cam3", "cam4"]
+    assert site.neighbours_of("cam2") == ["cam1", "cam3"] and not site.baseline_cameras
+    figures = mesh_latency(tmp_path / "street-4cams.toml", 12)
+    assert figures["cameras"] == 4
+    assert 0 < figures["median_ms"] <= figures["p95_ms"] and figures["in_process_ms"] > 0

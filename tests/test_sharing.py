@@ -74,6 +74,10 @@ def test_bad_or_foreign_evidence_is_refused_and_changes_nothing():
     spoofed = BeliefMessage(sender="cam5", frame=0, ids=ids, log_evidence=np.zeros((1, G)))
     with pytest.raises(ProtocolError, match="sender 'cam5' published on cam2's key"):
         me.receive(encode_belief(spoofed), key_owner="cam2")
+    future = BeliefMessage(sender="cam2", frame=10**9, ids=ids,
+                           log_evidence=np.log(np.full((1, G), 1 / G)))
+    with pytest.raises(ProtocolError, match="for frame 1000000000, after the latest"):
+        me.receive(encode_belief(future), key_owner="cam2", max_frame=70)
     assert np.array_equal(me.beliefs(ids)[0], before)
     with pytest.raises(ValueError, match="cannot be its own peer"):
         SharedBeliefs("cam1", G, ["cam1"])
