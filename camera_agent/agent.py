@@ -36,7 +36,7 @@ import numpy as np
 
 from protocol import (EstimatesMessage, ProtocolError, decode, decode_control, decode_pose,
                       decode_sensor, encode, encode_estimates, keys)
-from services.mesh import MeshSettings, Stop, open_session, say
+from services.mesh import LinkFaults, MeshSettings, Stop, open_session, say
 from sim_bridge.site import Site, SiteError
 
 from .geometry import PinholeCamera
@@ -52,7 +52,8 @@ inbox for ever (a spoofer's "timestamp from the future")."""
 class CameraAgent:
     def __init__(self, site: Site, camera_id: str, settings: MeshSettings,
                  deadline_ms: float = 100.0, realtime: bool = False, max_age_ms: float = 500.0,
-                 pose_max_age_s: float = 2.0, shared=None, on_estimates=None):
+                 pose_max_age_s: float = 2.0, shared=None, on_estimates=None,
+                 faults: LinkFaults = LinkFaults()):
         static, drones = [c.id for c in site.cameras], [d.id for d in site.drones]
         if camera_id not in static + drones:
             known = ", ".join(static + drones)
@@ -63,6 +64,7 @@ class CameraAgent:
         # drone -> (arrival, position, yaw in degrees)
         self.poses: dict[str, tuple[float, np.ndarray, float]] = {}
         self.shared, self.on_estimates = shared, on_estimates
+        self.faults, self._faulty = faults, []
         self._pub_belief = None
         self._belief_frames: dict[str, int] = {}  # peer -> latest frame of its evidence
         self.beliefs_received: dict[str, int] = {}  # belief messages per peer
@@ -192,7 +194,8 @@ class CameraAgent:
                 "neighbours": self.neighbours,
                 "mode": "realtime" if self.realtime else "frame-synchronous",
                 "received": dict(self.received), "dropped": self.dropped,
-                "beliefs_received": dict(self.beliefs_received)}
+                "beliefs_received": dict(self.beliefs_received),
+                "injected_losses": sum(p.lost for p in self._faulty)}
 
     # -- the loop ---------------------------------------------------------------------
     def _neighbour_messages(self, frame: int) -> list:
@@ -258,6 +261,13 @@ class CameraAgent:
             say(f"{self.camera_id}: neighbours now {', '.join(now) or 'none'}")
         self.neighbours = now
 
+    def _to_peers(self, publisher):
+        """A publisher of messages for the neighbours, behind the injected faults."""
+        if not self.faults:
+            return publisher
+        self._faulty.append(self.faults.wrap(publisher, self.camera_id))
+        return self._faulty[-1]
+
     def run(self, stop: Stop | None = None) -> int:
         """Join the mesh on a session of its own and track until the run ends."""
         session = open_session(self.settings)
@@ -286,10 +296,11 @@ class CameraAgent:
             if self.shared is not None:
                 declared += [session.declare_subscriber(keys.belief(site, peer), self._on_belief)
                              for peer in self.shared.peers]
-                self._pub_belief = session.declare_publisher(keys.belief(site, me))
+                self._pub_belief = self._to_peers(
+                    session.declare_publisher(keys.belief(site, me)))
                 declared.append(self._pub_belief)
             self._follow_graph()
-            pub_tracks = session.declare_publisher(keys.tracks(site, me))
+            pub_tracks = self._to_peers(session.declare_publisher(keys.tracks(site, me)))
             pub_estimates = session.declare_publisher(keys.estimates(site, me))
             declared += [pub_tracks, pub_estimates, session.declare_queryable(
                 keys.agent(site, me),

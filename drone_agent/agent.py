@@ -37,7 +37,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from protocol import PoseMessage, ProtocolError, decode_viewpoint, encode_pose, keys
-from services.mesh import MeshSettings, Stop, open_session, say
+from services.mesh import LinkFaults, MeshSettings, Stop, open_session, say
 from sim_bridge.site import Site, SiteError
 from sim_bridge.vehicle import (Geofence, ned_to_site, ned_velocity_to_site, ned_yaw_to_site,
                                 site_to_ned, site_velocity_to_ned, site_yaw_to_ned)
@@ -248,7 +248,8 @@ class Viewpoints:
 def run_drone(site: Site, drone_id: str, url: str, settings: MeshSettings | None,
               viewpoint: np.ndarray | None, on_exit: str = "land", viewpoints: str = "own",
               policy: str = DEFAULT_POLICY, weights=None, freeze_at: float | None = None,
-              deadline_ms: float = 100.0, health_timeout_s: float = 120.0) -> int:
+              deadline_ms: float = 100.0, health_timeout_s: float = 120.0,
+              faults: LinkFaults = LinkFaults()) -> int:
     """The whole drone process: ``viewpoint`` given -> `--goto` (no mesh); otherwise fly
     the viewpoints (``viewpoints``: "own", chosen by ``policy``, or "mesh") and track and
     classify on the mesh until the run ends or Ctrl-C."""
@@ -280,7 +281,8 @@ def run_drone(site: Site, drone_id: str, url: str, settings: MeshSettings | None
         views = Viewpoints(site, drone_id, rule=viewpoints == "own" and policy == "hover")
         shared = SharedBeliefs(drone_id, site.classifier_params().classes,
                                [d for d in team if d != drone_id], freeze_at)
-        tracking = CameraAgent(site, drone_id, settings, deadline_ms, shared=shared)
+        tracking = CameraAgent(site, drone_id, settings, deadline_ms, shared=shared,
+                               faults=faults)
         if chooser is not None:
             tracking.on_estimates = lambda est: views.put(
                 chooser.decide(tracking.drone_poses(), est, shared))

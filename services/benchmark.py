@@ -139,3 +139,40 @@ def mesh_report(frames: int = 200) -> str:
             lines.append(f"{m['cameras']:8d} {m['median_ms']:10.2f} {m['p95_ms']:8.2f} "
                          f"{m['in_process_ms']:14.2f} {m['median_ms'] - m['in_process_ms']:13.2f}")
     return "\n".join(lines)
+
+
+#: The transport faults of the sweep: loss fractions at no delay, delays at no loss.
+FAULTS = [(0.0, 0.0), (0.1, 0.0), (0.3, 0.0), (0.5, 0.0), (0.0, 100.0), (0.0, 300.0)]
+
+
+def fault_sweep(scene: str = "street-busy", frames: int | None = None,
+                deadline_ms: float = 100.0, seed: int = 0) -> str:
+    """MOTA / IDF1 of `ommatidia up` with messages between agents lost or delayed
+    (issue 6), every process on this machine, agents waiting ``deadline_ms`` for their
+    neighbours as deployed agents do (not `up`'s reproducible 2 s)."""
+    import json
+    import subprocess
+    import sys
+    import tempfile
+    lines = [f"transport faults, {scene}, seed {seed}, deadline {deadline_ms:.0f} ms, "
+             "every process on this machine",
+             f"{'loss':>5s} {'delay ms':>8s} {'ground MOTA':>11s} {'IDF1':>6s} "
+             f"{'image MOTA':>10s} {'IDF1':>6s} {'wall s':>7s}"]
+    with tempfile.TemporaryDirectory() as tmp:
+        for loss, delay in FAULTS:
+            path = f"{tmp}/faults.json"
+            cmd = [sys.executable, "-m", "services.cli", "up", scene, "--seed", str(seed),
+                   "--deadline-ms", str(deadline_ms), "--loss", str(loss),
+                   "--delay-ms", str(delay), "--json", path]
+            if frames:
+                cmd += ["--frames", str(frames)]
+            start = time.perf_counter()
+            subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            wall = time.perf_counter() - start
+            scores = json.loads(Path(path).read_text())["tracking"]
+            ground, image = scores["ground_plane"], scores["image_plane"]["median"]
+            lines.append(f"{loss:5.0%} {delay:8.0f} {ground['mota']:11.1f} "
+                         f"{ground['idf1']:6.1f} {image['mota']:10.1f} {image['idf1']:6.1f} "
+                         f"{wall:7.0f}")
+            print(lines[-1], file=sys.stderr, flush=True)
+    return "\n".join(lines)

@@ -155,6 +155,11 @@ def cmd_sim(args: argparse.Namespace) -> int:
                    await_agents=tuple(a for a in (args.wait_for or "").split(",") if a))
 
 
+def _faults(args: argparse.Namespace):
+    from .mesh import LinkFaults
+    return LinkFaults(args.loss, args.delay_ms)
+
+
 def cmd_camera(args: argparse.Namespace) -> int:
     from camera_agent.agent import CameraAgent
     from drone_agent.sharing import SharedBeliefs
@@ -164,7 +169,7 @@ def cmd_camera(args: argparse.Namespace) -> int:
                            site.neighbours_of(args.id), _freeze_at(args)) \
         if args.static_baseline and args.id in {c.id for c in site.cameras} else None
     agent = CameraAgent(site, args.id, _settings(args, site), args.deadline_ms,
-                        args.realtime, args.max_age_ms, shared=shared)
+                        args.realtime, args.max_age_ms, shared=shared, faults=_faults(args))
     return agent.run()
 
 
@@ -183,7 +188,7 @@ def cmd_drone(args: argparse.Namespace) -> int:
         return run_drone(site, args.id, args.mavlink, settings, viewpoint, args.on_exit,
                          viewpoints=args.viewpoints, policy=args.policy, weights=args.weights,
                          freeze_at=_freeze_at(args), deadline_ms=args.deadline_ms,
-                         health_timeout_s=args.health_timeout)
+                         health_timeout_s=args.health_timeout, faults=_faults(args))
     except DroneError as err:
         print(f"ommatidia: {err}", file=sys.stderr)
         return 1
@@ -219,7 +224,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     perception = Perception(args.policy, args.weights, args.freeze_beliefs,
                             args.static_baseline)
     return up(site, args.scene, args.seed, args.frames, args.json, args.out,
-              args.deadline_ms, args.port, args.drones, perception)
+              args.deadline_ms, args.port, args.drones, perception, _faults(args))
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -231,6 +236,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
               f"thread, 15 persons and 2 drones: median {ms['numpy']:.3f} ms with the numpy "
               f"actor a drone runs, {ms['torch']:.3f} ms with torch in the same run "
               f"(paper: 5 ms)")
+        return 0
+    if args.faults:
+        from .benchmark import fault_sweep
+        print(fault_sweep(args.scene, args.frames, seed=args.seed), flush=True)
         return 0
     if args.fuzz:
         from .fuzz import fuzz_report
@@ -352,6 +361,13 @@ def build_parser() -> argparse.ArgumentParser:
     baseline_flag(run)
     run.set_defaults(func=cmd_run)
 
+    def fault_flags(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--loss", type=float, default=0.0, metavar="P",
+                       help="tests and benchmarks: drop each message to the neighbours "
+                            "with probability P")
+        p.add_argument("--delay-ms", type=float, default=0.0, metavar="MS",
+                       help="tests and benchmarks: deliver messages to the neighbours MS late")
+
     def mesh_flags(p: argparse.ArgumentParser) -> None:
         p.add_argument("--connect", metavar="ENDPOINTS",
                        help="Zenoh endpoints, comma-separated (env OMMATIDIA_CONNECT; "
@@ -406,6 +422,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="real time: oldest neighbour data still fused")
     baseline_flag(camera)
     freeze_flag(camera)
+    fault_flags(camera)
     mesh_flags(camera)
     camera.set_defaults(func=cmd_camera)
 
@@ -427,6 +444,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="frame-synchronous wait for neighbours' messages")
     drone.add_argument("--health-timeout", type=float, default=120.0, metavar="S",
                        help="how long to wait for a healthy vehicle")
+    fault_flags(drone)
     mesh_flags(drone)
     drone.set_defaults(func=cmd_drone)
 
@@ -466,6 +484,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "reproducible even on a loaded machine")
     policy_flags(upp)
     baseline_flag(upp)
+    fault_flags(upp)
     upp.set_defaults(func=cmd_up)
 
     bench = sub.add_parser("bench", help="per-module times next to the paper's, message sizes")
@@ -478,6 +497,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="latency over the mesh for 3 and 12 camera processes instead")
     bench.add_argument("--policy", action="store_true",
                        help="the viewpoint policy's inference time per decision")
+    bench.add_argument("--faults", action="store_true",
+                       help="MOTA / IDF1 over the mesh with 0-50 %% of the messages between "
+                            "agents lost, or 100-300 ms late")
     bench.add_argument("--fuzz", type=_positive, nargs="?", const=100_000, default=None,
                        metavar="CASES", help="hostile messages against every wire decoder "
                                              "(default 100000; needs the test extras)")

@@ -14,6 +14,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -42,6 +43,87 @@ class MeshSettings:
         if self.listen:
             config["listen"] = {"endpoints": list(self.listen)}
         return config
+
+
+@dataclass(frozen=True)
+class LinkFaults:
+    """Injected transport faults on what an agent sends its neighbours (tracker and
+    belief messages), for tests and benchmarks: each message is lost with probability
+    ``loss``, and the rest arrive ``delay_ms`` late.  The evaluation channel (estimates)
+    and the camera's own sensor frames are spared: faults are between agents, and the
+    scores must still see every frame.  Losses are drawn from the sender's id, so a run
+    repeats."""
+
+    loss: float = 0.0
+    delay_ms: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.loss <= 1.0:
+            raise MeshError(f"--loss must be in [0, 1], got {self.loss}")
+        if not 0.0 <= self.delay_ms <= 60_000:
+            raise MeshError(f"--delay-ms must be in [0, 60000], got {self.delay_ms}")
+
+    def __bool__(self) -> bool:
+        return self.loss > 0 or self.delay_ms > 0
+
+    def args(self) -> list[str]:
+        """The agent flags that set these faults."""
+        return ["--loss", str(self.loss), "--delay-ms", str(self.delay_ms)] if self else []
+
+    def wrap(self, publisher, sender: str) -> "FaultyPublisher":
+        return FaultyPublisher(publisher, self, sender)
+
+
+class FaultyPublisher:
+    """A Zenoh publisher behind :class:`LinkFaults`: ``put`` drops or delays.  Delayed
+    messages leave in order from one thread, as a slow link would deliver them."""
+
+    def __init__(self, publisher, faults: LinkFaults, sender: str):
+        import numpy as np
+        self.publisher, self.faults = publisher, faults
+        self.rng = np.random.default_rng(list(sender.encode()))
+        self.lost = 0
+        self._due: list[tuple[float, bytes]] = []
+        self._wake = threading.Condition()
+        self._closed = False
+        self._line = None
+        if faults.delay_ms > 0:
+            self._line = threading.Thread(target=self._deliver, daemon=True)
+            self._line.start()
+
+    def put(self, data: bytes) -> None:
+        if self.rng.random() < self.faults.loss:
+            self.lost += 1
+            return
+        if self._line is None:
+            self.publisher.put(data)
+            return
+        with self._wake:
+            self._due.append((time.monotonic() + self.faults.delay_ms / 1e3, data))
+            self._wake.notify()
+
+    def _deliver(self) -> None:
+        with self._wake:
+            while not self._closed:
+                if not self._due:
+                    self._wake.wait()
+                    continue
+                wait = self._due[0][0] - time.monotonic()
+                if wait > 0:
+                    self._wake.wait(wait)
+                    continue
+                _, data = self._due.pop(0)
+                self.publisher.put(data)
+
+    def undeclare(self) -> None:
+        """Stop the delay line (messages still in it are lost, as on a link that goes
+        down) and undeclare the publisher."""
+        with self._wake:
+            self._closed = True
+            self._wake.notify()
+        if self._line is not None:
+            self._line.join()
+        self.publisher.undeclare()
 
 
 def _endpoints(text: str | None) -> tuple[str, ...] | None:

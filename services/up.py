@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from drone_agent.viewpoints import DEFAULT_POLICY
 from sim_bridge.site import Site
 
-from .mesh import say
+from .mesh import LinkFaults, say
 
 STARTUP_S = 20.0
 
@@ -138,7 +138,8 @@ class LocalMesh:
 
 def up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | None,
        out_dir: str | None, deadline_ms: float, port: int | None = None,
-       drones: int = 0, perception: Perception = Perception()) -> int:
+       drones: int = 0, perception: Perception = Perception(),
+       faults: LinkFaults = LinkFaults()) -> int:
     """Run everything; the evaluator's exit code, or the first failing child's."""
     mesh = LocalMesh(port)
     interrupted = False
@@ -156,7 +157,7 @@ def up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | N
         evaluator = mesh.start("evaluator", *eval_args, stdout=None, stderr=None)
         for cam in site.cameras:
             mesh.start(cam.id, "camera", scene, "--id", cam.id, "--deadline-ms", str(deadline_ms),
-                       *perception.baseline_args(), *perception.freeze_args())
+                       *perception.baseline_args(), *perception.freeze_args(), *faults.args())
         sim_args = ["sim", scene, "--seed", str(seed), *perception.baseline_args()]
         if frames:
             sim_args += ["--frames", str(frames)]
@@ -167,7 +168,7 @@ def up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | N
             for i, drone in enumerate(site.drones[:drones]):
                 mesh.start(drone.id, "drone", scene, "--id", drone.id, "--mavlink",
                            f"tcp:127.0.0.1:{base + 10 * i}", "--deadline-ms", str(deadline_ms),
-                           *perception.drone_args())
+                           *perception.drone_args(), *faults.args())
         else:
             sim_args += ["--no-drones"]
         mesh.start("sim", *sim_args)

@@ -419,3 +419,37 @@ def test_the_mesh_benchmark_measures_a_chain_of_cameras(tmp_path):
     figures = mesh_latency(tmp_path / "street-4cams.toml", 12)
     assert figures["cameras"] == 4
     assert 0 < figures["median_ms"] <= figures["p95_ms"] and figures["in_process_ms"] > 0
+
+
+def test_injected_loss_drops_what_an_agent_sends_its_neighbours_only(router):
+    from protocol import encode_sensor
+    from sim_bridge.publisher import sensor_message
+    from sim_bridge.world import World
+    cam2 = ommatidia("camera", "street-sparse", "--id", "cam2", "--connect", router,
+                     "--loss", "1.0", "--deadline-ms", "50")
+    try:
+        wait_alive(router, "street-sparse", ["cam2"])
+        session = open_session(MeshSettings(connect=(router,)))
+        heard = {"tracks": 0, "estimates": 0}
+        subs = [session.declare_subscriber(
+            getattr(keys, kind)("street-sparse", "cam2"),
+            lambda _s, kind=kind: heard.__setitem__(kind, heard[kind] + 1))
+            for kind in heard]
+        try:
+            world = World(load_site("street-sparse"), 0, 3)
+            for _ in range(3):
+                _, sensed = world.step()
+                session.put(keys.sensor("street-sparse", "cam2"),
+                            encode_sensor(sensor_message(sensed["cam2"])))
+                time.sleep(0.3)
+            rows = agent_status(session, "street-sparse", 2.0)
+        finally:
+            for sub in subs:
+                sub.undeclare()
+            session.close()
+        info = next(r for r in rows if r["id"] == "cam2")
+        assert info["frame"] == 2 and info["injected_losses"] == 3
+        assert heard == {"tracks": 0, "estimates": 3}
+    finally:
+        stop(cam2)
+    assert cam2.returncode == 0, cam2.stderr.read()
