@@ -89,6 +89,18 @@ def all_agents(site: str | None = None) -> str:
     return "/".join((ROOT, "*" if site is None else _checked(site, "site name"), "agents", "*"))
 
 
+def everything(site: str) -> str:
+    """Every key of a site (the recorder's subscription)."""
+    return _key(site, "**")
+
+
+def kind_of(key: str) -> str:
+    """What a concrete key carries: the chunk after the site ("sensor", "tracks",
+    "estimates", "truth", "control", ...); "" for a key outside the mesh's space."""
+    parts = str(key).split("/")
+    return parts[2] if len(parts) >= 3 and parts[0] == ROOT else ""
+
+
 def last_chunk(key: str) -> str:
     """The id at the end of a concrete key."""
     return str(key).rsplit("/", 1)[-1]

@@ -204,6 +204,21 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return emit(rec, args, f"{site.name} mesh seed {rec.seed}")
 
 
+def cmd_record(args: argparse.Namespace) -> int:
+    from .recording import LogHeader, record
+    site = _mesh_site(args)
+    header = LogHeader(site.name, args.scene, args.policy, args.static_baseline)
+    rec = record(site, header, _settings(args, site), args.out)
+    print(f"log: {args.out}")
+    return emit(rec, args, f"{site.name} recorded")
+
+
+def cmd_replay_log(args: argparse.Namespace) -> int:
+    from .recording import replay_log
+    rec = replay_log(args.log, load_site(args.site) if args.site else None)
+    return emit(rec, args, f"{rec.site.name} replayed from {args.log}")
+
+
 def cmd_status(args: argparse.Namespace) -> int:
     from .status import print_status
     return print_status(_settings(args), args.site, args.timeout)
@@ -224,7 +239,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     perception = Perception(args.policy, args.weights, args.freeze_beliefs,
                             args.static_baseline)
     return up(site, args.scene, args.seed, args.frames, args.json, args.out,
-              args.deadline_ms, args.port, args.drones, perception, _faults(args))
+              args.deadline_ms, args.port, args.drones, perception, _faults(args),
+              args.record)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -462,6 +478,25 @@ def build_parser() -> argparse.ArgumentParser:
     mesh_flags(evaluate)
     evaluate.set_defaults(func=cmd_evaluate)
 
+    rec = sub.add_parser("record", help="store every agent's output on the mesh to a log")
+    rec.add_argument("scene")
+    rec.add_argument("--out", required=True, metavar="FILE",
+                     help="the log to create (never overwritten)")
+    rec.add_argument("--json", metavar="PATH", help="also write the metrics as JSON")
+    rec.add_argument("--policy", choices=POLICIES, default=DEFAULT_POLICY,
+                     help="what the drones fly, for the classification label")
+    baseline_flag(rec)
+    mesh_flags(rec)
+    rec.set_defaults(func=cmd_record, plot="none")
+
+    replay_log = sub.add_parser("replay-log", help="the metrics of a recorded log, again")
+    replay_log.add_argument("log")
+    replay_log.add_argument("--site", metavar="SCENE",
+                            help="score on this site (default: the one the log names)")
+    replay_log.add_argument("--json", metavar="PATH")
+    replay_log.add_argument("--out", metavar="DIR")
+    replay_log.set_defaults(func=cmd_replay_log, plot="none")
+
     status = sub.add_parser("status", help="list live agents and what they are doing")
     status.add_argument("--site", help="only this site's agents")
     status.add_argument("--timeout", type=float, default=2.0)
@@ -485,6 +520,8 @@ def build_parser() -> argparse.ArgumentParser:
     policy_flags(upp)
     baseline_flag(upp)
     fault_flags(upp)
+    upp.add_argument("--record", metavar="FILE",
+                     help="also run the recorder: every agent's output to this log")
     upp.set_defaults(func=cmd_up)
 
     bench = sub.add_parser("bench", help="per-module times next to the paper's, message sizes")

@@ -78,31 +78,29 @@ class MeshEvaluator:
             say(f"evaluator: dropped a {what} message: {err}")
             return None
 
-    def on_truth(self, sample) -> None:
-        msg = self._guard("truth", decode_truth, sample.payload.to_bytes())
+    def on_truth(self, data: bytes) -> None:
+        msg = self._guard("truth", decode_truth, data)
         if msg is not None:
             with self.lock:
                 self.truth[msg.frame] = msg
                 self._check_complete(msg.frame)
 
-    def on_estimates(self, sample) -> None:
+    def on_estimates(self, data: bytes) -> None:
         # Only the header now: the full decode waits for the end, off the agents' CPU.
-        data = sample.payload.to_bytes()
         origin = self._guard("estimates", estimates_origin, data)
         if origin is not None and (origin[0] in self.models or origin[0] in self.drones):
             with self.lock:
                 self.reports[origin[1]][origin[0]] = data
                 self._check_complete(origin[1])
 
-    def on_tracks(self, sample) -> None:
-        data = sample.payload.to_bytes()
+    def on_tracks(self, data: bytes) -> None:
         count = self._guard("tracker", tracker_count, data)
         if count is not None:
             self.track_bytes += len(data)
             self.track_count += count
 
-    def on_control(self, sample) -> None:
-        msg = self._guard("control", decode_control, sample.payload.to_bytes())
+    def on_control(self, data: bytes) -> None:
+        msg = self._guard("control", decode_control, data)
         if msg is None:
             return
         with self.lock:
@@ -110,6 +108,14 @@ class MeshEvaluator:
             if msg.event == "end":
                 self.ended_at = time.monotonic()
             self.lock.notify_all()
+
+    def take(self, key: str, data: bytes) -> None:
+        """One message by the key it came on (a recorded log's replay); kinds the
+        evaluator does not score are ignored."""
+        handler = {"truth": self.on_truth, "estimates": self.on_estimates,
+                   "tracks": self.on_tracks, "control": self.on_control}.get(keys.kind_of(key))
+        if handler is not None:
+            handler(data)
 
     def status(self) -> dict:
         return {"id": EVALUATOR_ID, "role": "evaluator", "site": self.site.name,
@@ -180,10 +186,12 @@ class MeshEvaluator:
         wall = time.perf_counter()
         try:
             declared += [
-                session.declare_subscriber(keys.truth(name), self.on_truth),
-                session.declare_subscriber(keys.all_estimates(name), self.on_estimates),
-                session.declare_subscriber(keys.all_tracks(name), self.on_tracks),
-                session.declare_subscriber(keys.control(name), self.on_control),
+                session.declare_subscriber(key, lambda s, take=take: take(s.payload.to_bytes()))
+                for key, take in ((keys.truth(name), self.on_truth),
+                                  (keys.all_estimates(name), self.on_estimates),
+                                  (keys.all_tracks(name), self.on_tracks),
+                                  (keys.control(name), self.on_control))]
+            declared += [
                 session.declare_queryable(
                     keys.agent(name, EVALUATOR_ID),
                     lambda q: q.reply(keys.agent(name, EVALUATOR_ID),
@@ -207,9 +215,14 @@ class MeshEvaluator:
             for entity in reversed(declared):
                 entity.undeclare()
             session.close()
+        return self.scored(time.perf_counter() - wall)
+
+    def scored(self, seconds: float) -> RunRecord:
+        """Score everything collected; the record is marked interrupted unless the
+        sequence ended and every report came in."""
         finished = self._finished()
         self._score()
-        return self.record(time.perf_counter() - wall, interrupted=not finished)
+        return self.record(seconds, interrupted=not finished)
 
     def record(self, seconds: float, interrupted: bool) -> RunRecord:
         ev = self.evaluator

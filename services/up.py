@@ -26,6 +26,7 @@ from sim_bridge.site import Site
 from .mesh import LinkFaults, say
 
 STARTUP_S = 20.0
+RECORDER_FINISH_S = 60.0
 
 
 @dataclass(frozen=True)
@@ -139,7 +140,7 @@ class LocalMesh:
 def up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | None,
        out_dir: str | None, deadline_ms: float, port: int | None = None,
        drones: int = 0, perception: Perception = Perception(),
-       faults: LinkFaults = LinkFaults()) -> int:
+       faults: LinkFaults = LinkFaults(), record: str | None = None) -> int:
     """Run everything; the evaluator's exit code, or the first failing child's."""
     mesh = LocalMesh(port)
     interrupted = False
@@ -161,10 +162,17 @@ def up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | N
         sim_args = ["sim", scene, "--seed", str(seed), *perception.baseline_args()]
         if frames:
             sim_args += ["--frames", str(frames)]
+        awaited = [d.id for d in site.drones[:drones]]
+        recorder = None
+        if record:
+            recorder = mesh.start("recorder", "record", scene, "--out", record, "--policy",
+                       perception.policy, *perception.baseline_args())
+            awaited.append("recorder")  # the first frame waits until it listens
+        if awaited:
+            sim_args += ["--wait-for", ",".join(awaited)]
         if drones:
             base = free_port_block(len(site.drones), 10)
-            sim_args += ["--autopilot", "ardupilot", "--mavlink-base-port", str(base),
-                         "--wait-for", ",".join(d.id for d in site.drones[:drones])]
+            sim_args += ["--autopilot", "ardupilot", "--mavlink-base-port", str(base)]
             for i, drone in enumerate(site.drones[:drones]):
                 mesh.start(drone.id, "drone", scene, "--id", drone.id, "--mavlink",
                            f"tcp:127.0.0.1:{base + 10 * i}", "--deadline-ms", str(deadline_ms),
@@ -182,6 +190,12 @@ def up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | N
                     say(f"up: {child.name} exited with code {code}; stopping everything")
                     return code or 1
             time.sleep(0.1)
+        if recorder is not None:
+            # it scores its log and appends the metrics once the sequence has ended
+            try:
+                recorder.proc.wait(RECORDER_FINISH_S)
+            except subprocess.TimeoutExpired:
+                say(f"up: the recorder did not finish within {RECORDER_FINISH_S:.0f} s")
         return evaluator.proc.returncode
     except KeyboardInterrupt:
         interrupted = True
