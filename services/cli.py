@@ -240,7 +240,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                             args.static_baseline)
     return up(site, args.scene, args.seed, args.frames, args.json, args.out,
               args.deadline_ms, args.port, args.drones, perception, _faults(args),
-              args.record)
+              args.record, args.restart)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -522,6 +522,9 @@ def build_parser() -> argparse.ArgumentParser:
     fault_flags(upp)
     upp.add_argument("--record", metavar="FILE",
                      help="also run the recorder: every agent's output to this log")
+    upp.add_argument("--restart", action="store_true",
+                     help="start a dead agent or router again (at most 5 times each) "
+                          "instead of stopping everything")
     upp.set_defaults(func=cmd_up)
 
     bench = sub.add_parser("bench", help="per-module times next to the paper's, message sizes")

@@ -27,6 +27,7 @@ from .mesh import LinkFaults, say
 
 STARTUP_S = 20.0
 RECORDER_FINISH_S = 60.0
+MAX_RESTARTS = 5  # per child: an agent that keeps dying is a fault to stop on
 
 
 @dataclass(frozen=True)
@@ -89,6 +90,8 @@ def wait_for_port(port: int, proc: subprocess.Popen, timeout: float) -> bool:
 class Child:
     name: str
     proc: subprocess.Popen
+    args: tuple[str, ...] = ()
+    restarts: int = 0
 
 
 def ommatidia(*args: str) -> list[str]:
@@ -123,10 +126,18 @@ class LocalMesh:
 
     def start(self, name: str, *args: str, stdout=subprocess.DEVNULL,
               stderr=subprocess.STDOUT) -> Child:
-        child = Child(name, subprocess.Popen(ommatidia(*args), env=self.env, stdout=stdout,
-                                             stderr=stderr, text=True))
+        child = Child(name, self._spawn(args, stdout, stderr), args)
         self.children.append(child)
         return child
+
+    def _spawn(self, args, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT):
+        return subprocess.Popen(ommatidia(*args), env=self.env, stdout=stdout, stderr=stderr,
+                                text=True)
+
+    def restart(self, child: Child) -> None:
+        """Start a dead child again with the arguments it had (its output discarded)."""
+        child.proc = self._spawn(child.args)
+        child.restarts += 1
 
     def start_router(self) -> Child | None:
         """The router, once it accepts connections (None if it never does)."""
@@ -140,7 +151,8 @@ class LocalMesh:
 def up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | None,
        out_dir: str | None, deadline_ms: float, port: int | None = None,
        drones: int = 0, perception: Perception = Perception(),
-       faults: LinkFaults = LinkFaults(), record: str | None = None) -> int:
+       faults: LinkFaults = LinkFaults(), record: str | None = None,
+       restart: bool = False) -> int:
     """Run everything; the evaluator's exit code, or the first failing child's."""
     mesh = LocalMesh(port)
     interrupted = False
@@ -182,13 +194,24 @@ def up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | N
         mesh.start("sim", *sim_args)
         say(f"up: router on {mesh.endpoint}, {len(site.cameras)} camera agents, "
             f"{drones} drone agents, sim, evaluator")
+        # what --restart brings back: the router and the agents, whose state the others
+        # hold too (a camera recovers its people from its neighbours' trackers, sec. 4.3);
+        # not the sim, evaluator or recorder, whose runs would start again from nothing
+        restartable = {router.name, *(c.id for c in site.cameras),
+                       *(d.id for d in site.drones[:drones])}
         while evaluator.proc.poll() is None:
             for child in mesh.children:
                 code = child.proc.poll()
                 # agents and the sim end by themselves (0) once the sequence is over
-                if code is not None and child is not evaluator and (code != 0 or child is router):
-                    say(f"up: {child.name} exited with code {code}; stopping everything")
-                    return code or 1
+                if code is None or child is evaluator or (code == 0 and child is not router):
+                    continue
+                if restart and child.name in restartable and child.restarts < MAX_RESTARTS:
+                    say(f"up: {child.name} exited with code {code}; restarting it "
+                        f"({child.restarts + 1} of at most {MAX_RESTARTS})")
+                    mesh.restart(child)
+                    continue
+                say(f"up: {child.name} exited with code {code}; stopping everything")
+                return code or 1
             time.sleep(0.1)
         if recorder is not None:
             # it scores its log and appends the metrics once the sequence has ended

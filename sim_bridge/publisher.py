@@ -127,6 +127,19 @@ def _drone_cameras(site: Site, autopilots: AutopilotFleet | None) -> dict:
             for d, st in autopilots.states().items()}
 
 
+def _wait_for_the_mesh(changed: threading.Condition, alive: set[str], wanted: set[str],
+                       stop: Stop, timeout: float, what: str) -> None:
+    """Hold ``what`` while none of ``wanted`` is alive: with the router down every token
+    vanishes, and frames published then would reach nobody; once the router is back and
+    the agents have rejoined, the sequence goes on (after ``timeout``, regardless)."""
+    with changed:
+        if alive & wanted or stop:
+            return
+        say(f"sim: {what}: none of {', '.join(sorted(wanted))} alive (router down?); "
+            "waiting for the mesh")
+        changed.wait_for(lambda: bool(alive & wanted) or bool(stop), timeout=timeout)
+
+
 def _serve(site, world, name, cams, settings, wait_agents_s, step_timeout_s, realtime, stop,
            seed, autopilots, awaited: set[str]) -> int:
     session = open_session(settings)
@@ -134,14 +147,16 @@ def _serve(site, world, name, cams, settings, wait_agents_s, step_timeout_s, rea
     latencies: list[float] = []  # publish -> last camera's fused report, per frame
     changed = threading.Condition()
     drone_ids = {d.id for d in site.drones}
-    flying: set[str] = set()  # drones whose agents are alive: the pacing waits for them
+    # Agents alive now (liveliness): the pacing waits for the live cameras and drones
+    # only, so a dead agent costs the others nothing, and one that comes back is waited
+    # for again.
+    alive: set[str] = set()
 
     def on_liveliness(sample) -> None:
-        agent = keys.last_chunk(sample.key_expr)
-        if agent in drone_ids:
-            with changed:
-                (flying.add if sample.kind == zenoh.SampleKind.PUT else flying.discard)(agent)
-                changed.notify_all()
+        with changed:
+            agent = keys.last_chunk(sample.key_expr)
+            (alive.add if sample.kind == zenoh.SampleKind.PUT else alive.discard)(agent)
+            changed.notify_all()
 
     def on_estimates(sample) -> None:
         try:
@@ -152,10 +167,9 @@ def _serve(site, world, name, cams, settings, wait_agents_s, step_timeout_s, rea
             reported.setdefault(frame, set()).add(sender)
             changed.notify_all()
 
-    declared = [session.declare_subscriber(keys.all_estimates(name), on_estimates)]
-    if autopilots is not None:
-        declared.append(session.liveliness().declare_subscriber(
-            keys.all_agents(name), on_liveliness, history=True))
+    declared = [session.declare_subscriber(keys.all_estimates(name), on_estimates),
+                session.liveliness().declare_subscriber(keys.all_agents(name), on_liveliness,
+                                                        history=True)]
     try:
         pubs = {c: session.declare_publisher(keys.sensor(name, c))
                 for c in cams + list(world.drones)}
@@ -173,11 +187,12 @@ def _serve(site, world, name, cams, settings, wait_agents_s, step_timeout_s, rea
         for k in range(world.frames):
             if stop:
                 break
+            _wait_for_the_mesh(changed, alive, set(cams), stop, wait_agents_s, f"frame {k}")
             started = time.monotonic()
             truth, sensed = world.step(_drone_cameras(site, autopilots))
             frames_out = {c: encode_sensor(sensor_message(f)) for c, f in sensed.items()}
             with changed:
-                waiting_for = set(cams) | flying
+                waiting_for = (set(cams) | drone_ids) & alive
             published = time.monotonic()
             pub_truth.put(encode_truth(truth_message(truth)))
             for c, data in frames_out.items():
@@ -186,9 +201,10 @@ def _serve(site, world, name, cams, settings, wait_agents_s, step_timeout_s, rea
                 time.sleep(max(0.0, period - (time.monotonic() - started)))
                 continue
             with changed:
-                changed.wait_for(lambda: reported.get(k, set()) >= waiting_for or bool(stop),
-                                 timeout=step_timeout_s)
-                late = waiting_for - reported.pop(k, set())
+                # an agent that dies meanwhile is waited for no longer
+                changed.wait_for(lambda: reported.get(k, set()) >= waiting_for & alive
+                                 or bool(stop), timeout=step_timeout_s)
+                late = (waiting_for & alive) - reported.pop(k, set())
             if not late:
                 latencies.append(time.monotonic() - published)
             if late:
@@ -198,6 +214,7 @@ def _serve(site, world, name, cams, settings, wait_agents_s, step_timeout_s, rea
                 # The vehicles fly in real time: frames may not outrun them, or the drones
                 # would crawl through the sequence.
                 time.sleep(max(0.0, period - (time.monotonic() - started)))
+        _wait_for_the_mesh(changed, alive, {EVALUATOR_ID}, stop, wait_agents_s, "the end")
         pub_control.put(encode_control(ControlMessage(event="end", frames=world.frames,
                                                       seed=seed)))
         time.sleep(0.2)  # let the end message leave before the session closes
