@@ -2,10 +2,12 @@
 
 Publishes every camera's sensor frame on that camera's key and the ground truth for the
 evaluator.  In frame-synchronous mode (the default) it waits, before each next frame,
-until every camera has reported the current one (or ``step_timeout`` passes: a dead
-agent slows the sequence down but never stops it), which makes a run over the mesh
-reproduce `ommatidia run` exactly.  With ``realtime`` it publishes at the site's frame
-rate whatever the agents do.
+until every live camera has reported the current one (or ``step_timeout`` passes), which
+makes a run over the mesh reproduce `ommatidia run` exactly.  "Live" is the agent's
+liveliness token: a dead agent is waited for no longer (issue 6: it stalls nobody), one
+that comes back is waited for again, and while no camera is alive at all (the router is
+down: every token vanishes) the sequence holds until the mesh is back.  With
+``realtime`` it publishes at the site's frame rate whatever the agents do.
 
 With ``mavlink`` it also plays every drone's autopilot (:class:`sim_bridge.autopilot.Fleet`:
 a MAVLink endpoint per drone, flying in real time) and publishes each drone camera's
