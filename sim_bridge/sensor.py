@@ -276,9 +276,27 @@ class CameraSensor:
     def observe(self, truth: GroundTruth, camera: PinholeCamera | None = None) -> SensorFrame:
         """Detections of this frame; ``camera`` overrides the pose (mobile cameras)."""
         cam = camera if camera is not None else self.camera
-        m, rng = self.model, self.rng
         boxes, depth = cam.cylinder_boxes(truth.positions, 2 * truth.radii, truth.heights)
-        ranges = cam.distance_to(truth.positions)
+        det = self.detect(cam, truth.ids, boxes, depth, cam.distance_to(truth.positions),
+                          viewing_angles(cam, truth.positions, truth.headings))
+        probs, observed = self._classify(cam, truth, det.hit, depth, det.visible)
+        g = self.classifier.classes
+        false = len(det.order) - len(det.hit)
+        return SensorFrame(
+            camera_id=self.camera_id, frame=truth.frame, time=truth.time, camera=cam,
+            boxes=det.boxes, depth=det.depth, features=det.features, truth_ids=det.truth_ids,
+            class_probs=np.concatenate([probs, np.full((false, g), 1.0 / g)])[det.order],
+            class_observed=np.concatenate([observed, np.zeros(false, bool)])[det.order])
+
+    def detect(self, cam: PinholeCamera, ids: np.ndarray, boxes: np.ndarray,
+               depth: np.ndarray, ranges: np.ndarray, phi: np.ndarray) -> "Detections":
+        """The detector on people whose true boxes (n, 4), foot-point depths and ranges
+        (n,) and viewing angles ``phi`` (n,) are known: occlusion, misses, appearance,
+        box and depth noise, false positives, in no order.  :meth:`observe` gets the
+        boxes from the simulated cylinders; a replay of an annotated dataset passes its
+        annotated boxes (``cam`` then any camera with the same methods, e.g. a
+        :class:`~camera_agent.calibration.CalibratedCamera`)."""
+        m, rng = self.model, self.rng
         with np.errstate(invalid="ignore"):
             # Only people whose box meets the image can be seen or hide anyone.
             in_view = np.flatnonzero(
@@ -294,29 +312,37 @@ class CameraSensor:
         ramp = np.clip((visible - m.min_visible_fraction) / (1 - m.min_visible_fraction), 0, 1)
         hit = np.flatnonzero(eligible & (rng.random(len(depth)) < m.p_detect_full * ramp))
 
-        phi = viewing_angles(cam, truth.positions, truth.headings)
-        feats = self.appearance.features(truth.ids[hit], phi[hit], rng)
+        feats = self.appearance.features(ids[hit], phi[hit], rng)
         hidden = occluder[hit] >= 0
         if hidden.any():
             who = occluder[hit][hidden]
             w = occluded[hit][hidden][:, None]
-            mixed = (1 - w) * feats[hidden] + w * self.appearance.clean(truth.ids[who], phi[who])
+            mixed = (1 - w) * feats[hidden] + w * self.appearance.clean(ids[who], phi[who])
             feats[hidden] = _unit_rows(mixed)
         det_boxes, det_depth = self._noisy(cam, boxes[hit], depth[hit], ranges[hit])
 
         fp_boxes, fp_depth, fp_ranges = self._false_positives(cam, rng.poisson(m.false_positive_rate))
         fp_boxes, fp_depth = self._noisy(cam, fp_boxes, fp_depth, fp_ranges)
         fp_feats = self.appearance.unknown(len(fp_boxes), rng)
-        probs, observed = self._classify(cam, truth, hit, depth, visible)
-        g = self.classifier.classes
 
         order = rng.permutation(len(hit) + len(fp_boxes))  # detectors report in no order
-        return SensorFrame(
-            camera_id=self.camera_id, frame=truth.frame, time=truth.time, camera=cam,
+        return Detections(
             boxes=np.concatenate([det_boxes, fp_boxes])[order],
             depth=np.concatenate([det_depth, fp_depth])[order],
             features=np.concatenate([feats, fp_feats]).astype(np.float32)[order],
-            truth_ids=np.concatenate([truth.ids[hit], np.full(len(fp_boxes), -1)]
+            truth_ids=np.concatenate([ids[hit], np.full(len(fp_boxes), -1)]
                                      ).astype(np.int64)[order],
-            class_probs=np.concatenate([probs, np.full((len(fp_boxes), g), 1.0 / g)])[order],
-            class_observed=np.concatenate([observed, np.zeros(len(fp_boxes), bool)])[order])
+            hit=hit, visible=visible, order=order)
+
+
+@dataclass
+class Detections:
+    """What :meth:`CameraSensor.detect` reports, in report order, and how it got there."""
+
+    boxes: np.ndarray      # (k, 4) noisy boxes, real detections and false positives
+    depth: np.ndarray      # (k,) noisy foot-point depth
+    features: np.ndarray   # (k, D) float32
+    truth_ids: np.ndarray  # (k,) person id, -1 for false positives
+    hit: np.ndarray        # indices of the people detected, in the order before ``order``
+    visible: np.ndarray    # (n,) visible fraction of every person given
+    order: np.ndarray      # the permutation from (hits, false positives) to report order
