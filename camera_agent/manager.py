@@ -27,9 +27,10 @@ import numpy as np
 from protocol import TrackerMessage
 
 from . import association as lda
+from .calibration import CalibratedCamera
 from .geometry import PinholeCamera
 from .kalman import POSITION, STATE_DIM, VELOCITY, sum_information
-from .measurement import SensorNoise, cylinder_measurements
+from .measurement import SensorNoise, frame_measurements
 from .tracks import Contributions, TrackerConfig, TrackSet
 
 #: Prior covariance of a tracker created from a neighbour's (whose P is not sent,
@@ -109,13 +110,14 @@ class CameraTracker:
     def config(self) -> TrackerConfig:
         return self.tracks.config
 
-    def observe(self, frame: int, time: float, camera: PinholeCamera, boxes: np.ndarray,
-                depth: np.ndarray, features: np.ndarray) -> None:
-        """Predict to this frame and associate this camera's detections (sec. 4.2)."""
+    def observe(self, frame: int, time: float, camera: PinholeCamera | CalibratedCamera,
+                boxes: np.ndarray, depth: np.ndarray | None, features: np.ndarray) -> None:
+        """Predict to this frame and associate this camera's detections (sec. 4.2).
+        ``depth`` None: a calibrated camera places them on the ground plane instead."""
         timer = self.timings.start()
         self.tracks.predict(frame, time)
         timer.lap("filter", len(self.tracks))
-        meas = cylinder_measurements(camera, boxes, depth, features, self.noise)
+        meas = frame_measurements(camera, boxes, depth, features, self.noise)
         self._own, taken, unmatched = self.tracks.associate(meas)
         timer.lap("association", len(self.tracks))
         born = self.tracks.birth_from(meas, unmatched)
@@ -389,16 +391,18 @@ class CentralTracker:
         self.timings = Timings()
 
     def step(self, frame: int, time: float,
-             observations: Iterable[tuple[PinholeCamera, np.ndarray, np.ndarray, np.ndarray]]
+             observations: Iterable[tuple[PinholeCamera | CalibratedCamera, np.ndarray,
+                                          np.ndarray | None, np.ndarray]]
              ) -> None:
-        """One frame: ``observations`` are (camera, boxes, depth, features) per camera."""
+        """One frame: ``observations`` are (camera, boxes, depth, features) per camera;
+        depth None for a calibrated camera without one (ground plane)."""
         timer = self.timings.start()
         t = self.tracks
         t.predict(frame, time)
         timer.lap("filter", len(t))
         contributions = Contributions.empty()
         for camera, boxes, depth, features in observations:
-            meas = cylinder_measurements(camera, boxes, depth, features, self.noise)
+            meas = frame_measurements(camera, boxes, depth, features, self.noise)
             own, _, unmatched = t.associate(meas)
             contributions = contributions.concat(own)
             t.birth_from(meas, unmatched)

@@ -13,12 +13,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .calibration import CalibratedCamera
 from .geometry import PinholeCamera
 from .kalman import STATE_DIM
 
 
 #: Narrowest box (pixels, either side) that still places a person.
 MIN_BOX_PX = 1.0
+#: Std (m) of a ground-plane measurement's base height: the ground is taken as the
+#: plane z = 0, which real ground is only to within a few centimetres.  It also keeps R
+#: invertible, since the ground projection itself leaves z no freedom.
+GROUND_Z_STD = 0.05
+#: Floor (m^2) of the width and height variances, so that R stays invertible.
+SIZE_VAR_FLOOR = 1e-4
 
 
 @dataclass(frozen=True)
@@ -63,14 +70,11 @@ def cylinder_measurements(camera: PinholeCamera, boxes: np.ndarray, depth: np.nd
     boxes = np.asarray(boxes, dtype=float).reshape(-1, 4)
     depth = np.asarray(depth, dtype=float).reshape(-1)
     features = np.asarray(features, dtype=np.float32)
-    usable = ((boxes[:, 2] - boxes[:, 0]) >= MIN_BOX_PX) & ((boxes[:, 3] - boxes[:, 1]) >= MIN_BOX_PX)
-    detections = np.flatnonzero(usable)
-    if not usable.all():
-        boxes, depth, features = boxes[usable], depth[usable], features[usable]
+    detections = np.flatnonzero(_wide_enough(boxes))
+    boxes, depth, features = boxes[detections], depth[detections], features[detections]
     n = len(boxes)
     cyl = camera.boxes_to_cylinders(boxes, depth)
-    box_h = boxes[:, 3] - boxes[:, 1]
-    sigma_px = noise.box_noise_frac * np.abs(box_h)
+    sigma_px = _corner_std(boxes, noise)
     scale = depth / camera.focal
     J = np.zeros((n, 3, 3))
     J[:, 0, 0] = 1.0
@@ -83,12 +87,84 @@ def cylinder_measurements(camera: PinholeCamera, boxes: np.ndarray, depth: np.nd
     cam_cov = (J * stds[:, None, :] ** 2) @ np.swapaxes(J, 1, 2)
     R = np.zeros((n, 5, 5))
     R[:, :3, :3] = camera.rotation @ cam_cov @ camera.rotation.T
-    rel_d = sigma_d / np.maximum(depth, 1e-6)
-    size_rel_var = 2.0 * (sigma_px / np.maximum(box_h, 1e-6)) ** 2 + rel_d ** 2
-    R[:, 3, 3] = cyl[:, 3] ** 2 * size_rel_var + 1e-4
-    R[:, 4, 4] = cyl[:, 4] ** 2 * size_rel_var + 1e-4
+    _size_variances(R, cyl, boxes, sigma_px, sigma_d / np.maximum(depth, 1e-6))
     return Measurements(z=cyl, R=R, boxes=boxes, features=features,
                         isolated=boxes_isolated(boxes), detections=detections)
+
+
+def ground_plane_measurements(camera: CalibratedCamera, boxes: np.ndarray,
+                              features: np.ndarray, noise: SensorNoise) -> Measurements:
+    """Cylinder measurements of a frame from the calibration alone (no depth): the
+    foot point's ray meets the ground (:meth:`CalibratedCamera.ground_cylinders`), so
+    z5 = (x, y, 0, w, h) with w, h the box size at the foot point's depth.
+
+    Position covariance: the foot point's pixel noise (u the mean of two corners, std
+    sigma / sqrt 2; v one corner, std sigma; sigma = ``box_noise_frac`` * box height)
+    through the Jacobian J = d(x, y)/d(u, v) of the ground projection, Sigma = J
+    diag(.) J^T.  A pixel covers more ground the farther and the more grazing the ray,
+    so far people get a larger R, elongated along the viewing direction, as with depth.
+    Base height: ``GROUND_Z_STD``.  Width and height: two corners each plus the
+    relative error of the depth, whose variance is the position covariance along the
+    optical axis' ground direction.
+
+    Boxes under ``MIN_BOX_PX`` (see :func:`cylinder_measurements`) and boxes whose foot
+    point lies above the horizon (no ground under it) are dropped.
+    """
+    boxes = np.asarray(boxes, dtype=float).reshape(-1, 4)
+    features = np.asarray(features, dtype=np.float32)
+    cyl, depth = camera.ground_cylinders(boxes)
+    usable = _wide_enough(boxes) & np.isfinite(cyl).all(axis=1) & (depth > 0)
+    detections = np.flatnonzero(usable)
+    boxes, features, cyl, depth = (boxes[detections], features[detections], cyl[detections],
+                                   depth[detections])
+    n = len(boxes)
+    sigma_px = _corner_std(boxes, noise)
+    foot = np.column_stack([0.5 * (boxes[:, 0] + boxes[:, 2]), boxes[:, 3]])
+    J = camera.ground_jacobian(foot)
+    stds = np.stack([sigma_px / np.sqrt(2.0), sigma_px], axis=1)
+    R = np.zeros((n, 5, 5))
+    R[:, :2, :2] = (J * stds[:, None, :] ** 2) @ np.swapaxes(J, 1, 2)
+    R[:, 2, 2] = GROUND_Z_STD ** 2
+    # depth = (R_wc p + t)_z changes by the optical axis' ground components per metre
+    axis_xy = camera.world_to_camera[2, :2]
+    var_d = np.einsum("i,nij,j->n", axis_xy, R[:, :2, :2], axis_xy)
+    _size_variances(R, cyl, boxes, sigma_px, np.sqrt(var_d) / np.maximum(depth, 1e-6))
+    return Measurements(z=cyl, R=R, boxes=boxes, features=features,
+                        isolated=boxes_isolated(boxes), detections=detections)
+
+
+def frame_measurements(camera: PinholeCamera | CalibratedCamera, boxes: np.ndarray,
+                       depth: np.ndarray | None, features: np.ndarray,
+                       noise: SensorNoise) -> Measurements:
+    """A camera frame's measurements: eq. (1)-(2) with the sensor's depth where it has
+    one, the calibrated ground plane where it has none (``depth`` None)."""
+    if depth is not None:
+        return cylinder_measurements(camera, boxes, depth, features, noise)
+    if not isinstance(camera, CalibratedCamera):
+        raise TypeError(f"detections without depth need a CalibratedCamera to put them on "
+                        f"the ground, got {type(camera).__name__}")
+    return ground_plane_measurements(camera, boxes, features, noise)
+
+
+def _wide_enough(boxes: np.ndarray) -> np.ndarray:
+    """Boxes at least ``MIN_BOX_PX`` wide and tall."""
+    return ((boxes[:, 2] - boxes[:, 0]) >= MIN_BOX_PX) & ((boxes[:, 3] - boxes[:, 1]) >= MIN_BOX_PX)
+
+
+def _corner_std(boxes: np.ndarray, noise: SensorNoise) -> np.ndarray:
+    """Pixel std of each box corner: the sensor's fraction of the box height."""
+    return noise.box_noise_frac * np.abs(boxes[:, 3] - boxes[:, 1])
+
+
+def _size_variances(R: np.ndarray, cyl: np.ndarray, boxes: np.ndarray, sigma_px: np.ndarray,
+                    rel_depth_std: np.ndarray) -> None:
+    """Width and height variances into R (in place): each is a box side (two corners)
+    scaled by the depth, so its relative variance is 2 (sigma_px / side)^2 plus the
+    depth's relative variance.  Box height scales both, as the corner noise does."""
+    box_h = boxes[:, 3] - boxes[:, 1]
+    size_rel_var = 2.0 * (sigma_px / np.maximum(box_h, 1e-6)) ** 2 + rel_depth_std ** 2
+    R[:, 3, 3] = cyl[:, 3] ** 2 * size_rel_var + SIZE_VAR_FLOOR
+    R[:, 4, 4] = cyl[:, 4] ** 2 * size_rel_var + SIZE_VAR_FLOOR
 
 
 def boxes_isolated(boxes: np.ndarray) -> np.ndarray:
