@@ -128,16 +128,10 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
                 estimates = {c: shared for c in cam_ids}
                 network = (shared.global_ids, shared.x[:, :2])
             else:
-                for c in cam_ids:
-                    s = sensed[c]
-                    trackers[c].observe(truth.frame, truth.time, s.camera, s.boxes, s.depth,
-                                        s.features)
-                wire = {c: encode(trackers[c].outgoing()) for c in cam_ids}
-                for c in cam_ids:
-                    inbox = [decode(wire[n]) for n in neighbours[c]]
-                    sent_bytes += sum(len(wire[n]) for n in neighbours[c])
-                    sent_trackers += sum(len(m.ids) for m in inbox)
-                    trackers[c].fuse(inbox)
+                frame_bytes, frame_trackers = distributed_step(
+                    trackers, neighbours, truth.frame, truth.time,
+                    {c: (s.camera, s.boxes, s.depth, s.features) for c, s in sensed.items()})
+                sent_bytes, sent_trackers = sent_bytes + frame_bytes, sent_trackers + frame_trackers
                 estimates = {c: trackers[c].estimates() for c in cam_ids}
                 network = None
                 if perception is not None:
@@ -175,6 +169,24 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
         "bytes_per_tracker": sent_bytes / sent_trackers if sent_trackers else 0.0,
         "bytes_per_frame_per_camera": sent_bytes / max(n_frames * len(cam_ids), 1)}
     return rec
+
+
+def distributed_step(trackers: dict[str, CameraTracker], neighbours: dict[str, list[str]],
+                     frame: int, time: float, observations: dict[str, tuple]) -> tuple[int, int]:
+    """One frame of the distributed tracker: every camera observes its detections
+    (``observations``: camera id -> (camera, boxes, depth or None, features)), then
+    fuses the encoded messages of its graph neighbours.  Returns the bytes and the
+    trackers the messages carried."""
+    for c, tracker in trackers.items():
+        tracker.observe(frame, time, *observations[c])
+    wire = {c: encode(tracker.outgoing()) for c, tracker in trackers.items()}
+    sent_bytes = sent_trackers = 0
+    for c, tracker in trackers.items():
+        inbox = [decode(wire[n]) for n in neighbours[c]]
+        sent_bytes += sum(len(wire[n]) for n in neighbours[c])
+        sent_trackers += sum(len(m.ids) for m in inbox)
+        tracker.fuse(inbox)
+    return sent_bytes, sent_trackers
 
 
 def _neighbours(site: Site, mode: str, fleet, cam_ids: list[str]) -> dict[str, list[str]]:
