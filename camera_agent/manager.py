@@ -121,6 +121,10 @@ class CameraTracker:
         self._own, taken, unmatched = self.tracks.associate(meas)
         timer.lap("association", len(self.tracks))
         born = self.tracks.birth_from(meas, unmatched)
+        # Confirmed now rather than at the end of the cycle, so that this frame's
+        # message announces them: neighbours link them this frame, before each camera
+        # reports its own copy of a person under an id of its own.
+        self.tracks.confirm()
         owners = np.full(len(np.asarray(boxes).reshape(-1, 4)), -1, dtype=np.int64)
         owners[meas.detections[taken]] = self.tracks.ids[self._own.owners]
         owners[meas.detections[unmatched]] = self.tracks.ids[born]

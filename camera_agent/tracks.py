@@ -341,12 +341,16 @@ class TrackSet:
         informed[contributions.owners[np.abs(contributions.U).sum(axis=(1, 2)) > 0]] = True
         self.misses[informed] = 0
 
+    def confirm(self) -> None:
+        """Confirm the trackers with ``confirm_hits`` associations."""
+        self.confirmed |= self.hits >= self.config.confirm_hits
+
     def lifecycle(self, lost: np.ndarray | None = None) -> None:
         """Confirm trackers with enough hits, merge duplicates, drop tentative ones that
         missed, confirmed ones lost for too long (see :class:`TrackerConfig`) and those
         the mask ``lost`` names."""
         cfg = self.config
-        self.confirmed |= self.hits >= cfg.confirm_hits
+        self.confirm()
         alive = np.where(self.confirmed, self.misses <= cfg.max_misses,
                          self.misses <= cfg.tentative_max_misses)
         alive &= ~self.duplicates()
