@@ -24,6 +24,10 @@ MIN_BOX_PX = 1.0
 #: plane z = 0, which real ground is only to within a few centimetres.  It also keeps R
 #: invertible, since the ground projection itself leaves z no freedom.
 GROUND_Z_STD = 0.05
+#: A box whose bottom is this close to the image's lower edge was cut by it: its
+#: bottom is the border, not the feet, and the ground under it is not where the person
+#: stands (metres off for people near the camera).
+BORDER_PX = 1.0
 #: Floor (m^2) of the width and height variances, so that R stays invertible.
 SIZE_VAR_FLOOR = 1e-4
 
@@ -113,7 +117,8 @@ def ground_plane_measurements(camera: CalibratedCamera, boxes: np.ndarray,
     boxes = np.asarray(boxes, dtype=float).reshape(-1, 4)
     features = np.asarray(features, dtype=np.float32)
     cyl, depth = camera.ground_cylinders(boxes)
-    usable = _wide_enough(boxes) & np.isfinite(cyl).all(axis=1) & (depth > 0)
+    usable = (_wide_enough(boxes) & np.isfinite(cyl).all(axis=1) & (depth > 0)
+              & (boxes[:, 3] < camera.height - BORDER_PX))
     detections = np.flatnonzero(usable)
     boxes, features, cyl, depth = (boxes[detections], features[detections], cyl[detections],
                                    depth[detections])
