@@ -8,12 +8,14 @@ import sys
 import time
 from pathlib import Path
 
+from camera_agent.calibration import CalibrationError
 from drone_agent.beliefs import CLASSIFIED_THRESHOLD
 from drone_agent.viewpoints import DEFAULT_POLICY, POLICIES, PolicyError, ViewpointChooser
 from sim_bridge.site import SiteError, load_site
 
 from .mesh import MeshError
 from .pipeline import MODES, RunRecord, run_scene
+from .replay import ReplayError
 
 DEFAULT_SCENE = "street-busy"
 #: train-policy's DAgger rounds and PPO steps after cloning: those of the shipped weights.
@@ -42,17 +44,23 @@ class Progress:
         self.stream.flush()
 
 
-def metrics_table(rec: RunRecord) -> str:
-    """The run's scores as a plain-text table (percent, like the paper)."""
-    img = rec.metrics["image_plane"]
+def score_lines(metrics: dict) -> list[str]:
+    """Per-camera, median image-plane and ground-plane scores, one row each."""
+    img = metrics["image_plane"]
     rows = [(cam, s) for cam, s in img["per_camera"].items()]
     rows.append(("median (image)", img["median"]))
-    rows.append(("ground plane", rec.metrics["ground_plane"]))
-    head = f"{'':16s} {'MOTA':>7s} {'IDF1':>7s} {'MOTP':>7s} {'FP':>6s} {'FN':>6s} {'IDSW':>5s}"
-    lines = [f"{rec.site.name}  mode={rec.mode}  seed={rec.seed}  frames={rec.frames}", head]
+    rows.append(("ground plane", metrics["ground_plane"]))
+    lines = [f"{'':16s} {'MOTA':>7s} {'IDF1':>7s} {'MOTP':>7s} {'FP':>6s} {'FN':>6s} {'IDSW':>5s}"]
     for name, s in rows:
         lines.append(f"{name:16s} {s['mota']:7.2f} {s['idf1']:7.2f} {s['motp']:7.2f} "
                      f"{s['fp']:6.0f} {s['fn']:6.0f} {s['idsw']:5.0f}")
+    return lines
+
+
+def metrics_table(rec: RunRecord) -> str:
+    """The run's scores as a plain-text table (percent, like the paper)."""
+    lines = [f"{rec.site.name}  mode={rec.mode}  seed={rec.seed}  frames={rec.frames}",
+             *score_lines(rec.metrics)]
     c = rec.classification
     if c:
         percent = lambda v: "-" if v is None else f"{v:.1f} %"  # noqa: E731
@@ -303,6 +311,47 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0 if ok else 1
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    from .replay import Grid, read_wildtrack, replay
+    grid = Grid(args.grid_origin, args.cell, args.grid_width, args.unit, args.grid_height)
+    dataset = read_wildtrack(args.dataset, grid)
+    rec = replay(dataset, grid, args.seed, args.fps,
+                 progress=None if args.quiet else Progress(f"replay {Path(args.dataset).name}"))
+    print(f"{rec.dataset}  format={args.format}  seed={rec.seed}  frames={rec.frames}  "
+          f"{rec.frame_rate_hz:g} fps  cameras={len(rec.graph)}")
+    print("\n".join(score_lines(rec.metrics)))
+    print(f"foot points of lone annotated boxes: median {rec.foot_point_error_m:.3f} m from "
+          f"their annotated positions; graph: " + ", ".join(
+              f"{c}-{n}" for c, ns in rec.graph.items() for n in ns if c < n) or "no edges")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(rec.summary(), indent=2))
+        print(f"metrics: {args.json}")
+    return 0
+
+
+def _pair(flag: str):
+    """An argparse type: two comma-separated numbers X,Y."""
+    def parse(text: str) -> tuple[float, float]:
+        try:
+            x, y = (float(v) for v in text.split(","))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected X,Y (two numbers), got {text!r}") from None
+        return x, y
+    parse.__name__ = flag
+    return parse
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {value}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ommatidia",
@@ -492,6 +541,30 @@ def build_parser() -> argparse.ArgumentParser:
                     help="redo the cloning and ignore an existing PPO checkpoint")
     tp.set_defaults(func=cmd_train_policy)
 
+    rp = sub.add_parser("replay", help="track a calibrated multi-camera dataset (WILDTRACK, "
+                        "MultiviewX) from its annotated boxes and score it")
+    rp.add_argument("dataset", help="the dataset folder (annotations_positions/, calibrations/)")
+    rp.add_argument("--format", choices=("wildtrack",), default="wildtrack",
+                    help="the dataset layout (WILDTRACK's, which MultiviewX shares)")
+    rp.add_argument("--grid-origin", type=_pair("--grid-origin"), default=(0.0, 0.0),
+                    metavar="X,Y", help="world position of grid cell 0 (default 0,0 as "
+                                        "MultiviewX; WILDTRACK: -300,-900)")
+    rp.add_argument("--cell", type=_positive_float, default=0.025, metavar="SIZE",
+                    help="grid cell size in world units (default 0.025; WILDTRACK: 2.5)")
+    rp.add_argument("--grid-width", type=_positive, default=1000, metavar="N",
+                    help="cells per grid row (default 1000; WILDTRACK: 480)")
+    rp.add_argument("--grid-height", type=_positive, default=None, metavar="N",
+                    help="grid rows, the scored area (default: up to the farthest annotated "
+                         "row; MultiviewX 640, WILDTRACK 1440)")
+    rp.add_argument("--unit", choices=("m", "cm"), default="m",
+                    help="world unit of the grid and the extrinsics (default m; WILDTRACK: cm)")
+    rp.add_argument("--fps", type=_positive_float, default=2.0, metavar="HZ",
+                    help="annotated frames per second (default 2, as both datasets)")
+    rp.add_argument("--seed", type=int, default=0, help="the sensor model's noise")
+    rp.add_argument("--json", metavar="PATH", help="write the metrics as JSON")
+    rp.add_argument("--quiet", action="store_true", help="no progress bar")
+    rp.set_defaults(func=cmd_replay)
+
     rep = sub.add_parser("report", help="all sequences x modes x seeds, mean, as a table")
     rep.add_argument("--seeds", type=_positive, default=5)
     rep.add_argument("--jobs", type=_positive, default=2)
@@ -528,11 +601,30 @@ _positive = _integer_at_least(1)
 _non_negative = _integer_at_least(0)
 
 
+#: Options whose values may start with "-" but are no plain number (argparse would take
+#: "--grid-origin -300,-900" for two options).
+_DASHED_VALUES = ("--grid-origin",)
+
+
+def _attach_dashed_values(argv: list[str]) -> list[str]:
+    """``FLAG VALUE`` as ``FLAG=VALUE`` for the options of ``_DASHED_VALUES``."""
+    out: list[str] = []
+    it = iter(argv)
+    for arg in it:
+        if arg in _DASHED_VALUES:
+            value = next(it, None)
+            out.append(arg if value is None else f"{arg}={value}")
+        else:
+            out.append(arg)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    argv = _attach_dashed_values(list(sys.argv[1:] if argv is None else argv))
     args = parser.parse_args(argv)
     if args.command is None:
-        args = parser.parse_args(["run", *(argv if argv is not None else sys.argv[1:])])
+        args = parser.parse_args(["run", *argv])
     try:
         return args.func(args)
     except SiteError as err:
@@ -541,7 +633,7 @@ def main(argv: list[str] | None = None) -> int:
     except MeshError as err:
         print(f"ommatidia: {err}", file=sys.stderr)
         return 1
-    except PolicyError as err:
+    except (PolicyError, CalibrationError, ReplayError) as err:
         print(f"ommatidia: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
