@@ -1,0 +1,164 @@
+"""`ommatidia replay`: the distributed tracker on the MultiviewX sample (WILDTRACK
+format) end to end through the command line, the WILDTRACK conventions (plain-XML
+extrinsics, centimetres, a shifted grid), people outside every view, and bad inputs."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.replay import Grid, ReplayError, read_wildtrack, replay
+
+
+def _data_root() -> Path | None:
+    for root in (Path(__file__).resolve().parents[1].parent / "shared" / "data",
+                 Path("/work/shared/data")):
+        if root.is_dir():
+            return root
+    return None
+
+
+DATA = _data_root()
+SAMPLE = DATA / "multiviewx-sample" if DATA else None
+pytestmark = pytest.mark.skipif(SAMPLE is None or not SAMPLE.is_dir(),
+                                reason="the MultiviewX sample (shared/data/multiviewx-sample) "
+                                       "is not here")
+REPO = Path(__file__).resolve().parents[1]
+#: The issue's target for the sample's ground-plane MOTA.
+TARGET_MOTA = 80.0
+
+
+def _ommatidia(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=cwd,
+                          capture_output=True, text=True, timeout=300,
+                          env={"PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1",
+                               "PATH": "/usr/bin:/bin"})
+
+
+@pytest.fixture(scope="module")
+def sample_replay(tmp_path_factory):
+    out = tmp_path_factory.mktemp("replay")
+    res = _ommatidia("replay", str(SAMPLE), "--json", str(out / "m.json"), "--quiet", cwd=out)
+    return res, out / "m.json"
+
+
+def test_cli_replay_prints_the_table_and_writes_the_json(sample_replay):
+    res, path = sample_replay
+    assert res.returncode == 0, res.stderr
+    assert "ground plane" in res.stdout and "median (image)" in res.stdout
+    data = json.loads(path.read_text())
+    assert data["format"] == "wildtrack" and data["frames"] == 10
+    assert data["frame_rate_hz"] == 2.0
+    assert data["cameras"] == [f"Camera{n}" for n in range(1, 7)]
+    # the six cameras all look at the same 25 m x 16 m: every pair shares ground
+    assert all(len(n) == 5 for n in data["graph"].values())
+    assert data["foot_point_error_m"] < 0.15
+    ground = data["tracking"]["ground_plane"]
+    assert ground["num_gt"] == 434 and ground["num_frames"] == 10
+    for key in ("mota", "idf1", "motp", "fp", "fn", "idsw"):
+        assert key in ground and key in data["tracking"]["image_plane"]["median"]
+    assert set(data["tracking"]["image_plane"]["per_camera"]) == set(data["cameras"])
+    # what the run measures today (see the target below): far above chance, so that a
+    # break in the calibration, the measurements or the graph shows
+    assert ground["mota"] > 10 and ground["idf1"] > 50 and ground["motp"] > 60
+
+
+@pytest.mark.xfail(strict=True, reason="the issue's target is not reached: with the "
+                   "sensor model's occlusion misses (a camera detects ~45 % of MultiviewX's "
+                   "crowd), box noise and false positives, the distributed manager links "
+                   "and merges wrongly at 2 fps; ground-plane MOTA is 10-35 over seeds "
+                   "(annotated boxes as perfect detections: 85)")
+def test_cli_replay_reaches_the_target_mota(sample_replay):
+    res, path = sample_replay
+    assert res.returncode == 0, res.stderr
+    assert json.loads(path.read_text())["tracking"]["ground_plane"]["mota"] >= TARGET_MOTA
+
+
+def test_cli_replay_bad_inputs_name_what_is_wrong(tmp_path):
+    res = _ommatidia("replay", str(tmp_path / "missing"), "--quiet", cwd=tmp_path)
+    assert res.returncode == 2 and "missing: dataset folder not found" in res.stderr
+    res = _ommatidia("replay", str(SAMPLE), "--grid-origin", "abc", cwd=tmp_path)
+    assert res.returncode == 2 and "--grid-origin: expected X,Y" in res.stderr
+    res = _ommatidia("replay", str(SAMPLE), "--cell", "0", cwd=tmp_path)
+    assert res.returncode == 2 and "--cell: expected a positive number" in res.stderr
+    # WILDTRACK's flags (accepted as such) do not fit MultiviewX's calibration and grid
+    res = _ommatidia("replay", str(SAMPLE), "--grid-origin", "-300,-900", "--cell", "2.5",
+                     "--grid-width", "480", "--unit", "cm", "--quiet", cwd=tmp_path)
+    assert res.returncode == 2, res.stdout
+    assert "--grid-origin/--cell/--grid-width/--unit" in res.stderr
+    assert "Traceback" not in res.stderr
+
+
+def _sample_copy(tmp_path: Path, frames: int = 3) -> Path:
+    """The sample's calibration (linked) and its first annotation files (copied)."""
+    root = tmp_path / "ds"
+    (root / "calibrations").mkdir(parents=True)
+    for part in ("intrinsic", "extrinsic"):
+        (root / "calibrations" / part).symlink_to(SAMPLE / "calibrations" / part)
+    (root / "annotations_positions").mkdir()
+    for path in sorted((SAMPLE / "annotations_positions").glob("*.json"))[:frames]:
+        (root / "annotations_positions" / path.name).write_text(path.read_text())
+    return root
+
+
+def test_missing_extrinsic_and_bad_annotations_are_named(tmp_path):
+    root = tmp_path / "ds"
+    (root / "calibrations" / "extrinsic").mkdir(parents=True)
+    (root / "calibrations" / "intrinsic").symlink_to(SAMPLE / "calibrations" / "intrinsic")
+    with pytest.raises(ReplayError, match=r"extr_Camera1.xml: extrinsic calibration of "
+                                          r"camera Camera1 not found"):
+        read_wildtrack(root)
+    root = _sample_copy(tmp_path / "b", 1)
+    (root / "annotations_positions" / "00002.json").write_text('[{"personID": 1}]')
+    with pytest.raises(ReplayError, match=r"00002.json: not a WILDTRACK annotation file "
+                                          r"\(missing key 'positionID'\)"):
+        read_wildtrack(root)
+
+
+def test_people_outside_every_view_are_misses_not_crashes(tmp_path):
+    root = _sample_copy(tmp_path)
+    for path in (root / "annotations_positions").glob("*.json"):
+        people = json.loads(path.read_text())
+        people.append({"personID": 999, "positionID": 5 * 1000 + 500,
+                       "views": [{"viewNum": v, "xmin": -1, "ymin": -1, "xmax": -1, "ymax": -1}
+                                 for v in range(6)]})
+        path.write_text(json.dumps(people))
+    dataset = read_wildtrack(root)
+    assert np.isnan(dataset.frames[0].boxes[-1]).all()
+    rec = replay(dataset, Grid())
+    assert rec.metrics["ground_plane"]["num_gt"] == sum(len(f.ids) for f in dataset.frames)
+
+
+def test_wildtrack_conventions(tmp_path):
+    """The sample rewritten as WILDTRACK ships it: extrinsics as plain XML in
+    centimetres, positions on a 480-wide grid of 2.5 cm cells from (-300, -900) cm
+    (the people who fit on it).  The replay places them as well as on the original."""
+    from camera_agent.calibration import read_opencv_matrix
+    root = tmp_path / "wt"
+    (root / "calibrations" / "extrinsic").mkdir(parents=True)
+    (root / "calibrations" / "intrinsic").symlink_to(SAMPLE / "calibrations" / "intrinsic")
+    for n in range(1, 7):
+        src = SAMPLE / "calibrations" / "extrinsic" / f"extr_Camera{n}.xml"
+        rvec, tvec = (read_opencv_matrix(src, key, (3,)) for key in ("rvec", "tvec"))
+        (root / "calibrations" / "extrinsic" / src.name).write_text(
+            "<?xml version=\"1.0\"?>\n<opencv_storage>\n"
+            f"<rvec>{' '.join(map(repr, rvec.tolist()))}</rvec>\n"
+            f"<tvec>{' '.join(map(repr, (100 * tvec).tolist()))}</tvec>\n</opencv_storage>\n")
+    (root / "annotations_positions").mkdir()
+    for path in sorted((SAMPLE / "annotations_positions").glob("*.json"))[:3]:
+        people = []
+        for p in json.loads(path.read_text()):
+            x_cm, y_cm = 2.5 * (p["positionID"] % 1000), 2.5 * (p["positionID"] // 1000)
+            col, row = round((x_cm + 300) / 2.5), round((y_cm + 900) / 2.5)
+            if col < 480:
+                people.append(p | {"positionID": row * 480 + col})
+        (root / "annotations_positions" / path.name).write_text(json.dumps(people))
+    grid = Grid((-300.0, -900.0), 2.5, 480, "cm")
+    dataset = read_wildtrack(root, grid)
+    assert dataset.cameras["Camera1"].position[2] == pytest.approx(2.5, abs=0.01)
+    rec = replay(dataset, grid)
+    assert rec.foot_point_error_m < 0.15
+    assert rec.metrics["ground_plane"]["num_gt"] > 30
