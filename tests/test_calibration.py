@@ -18,16 +18,10 @@ from camera_agent.manager import CameraTracker
 from camera_agent.measurement import (SensorNoise, boxes_isolated, frame_measurements,
                                       ground_plane_measurements)
 
-
-def _data_root() -> Path | None:
-    for root in (Path(__file__).resolve().parents[1].parent / "shared" / "data",
-                 Path("/work/shared/data")):
-        if root.is_dir():
-            return root
-    return None
+from shared_data import data_root
 
 
-DATA = _data_root()
+DATA = data_root()
 MULTIVIEWX = DATA / "multiviewx-sample" if DATA else None
 PETS = DATA / "pets2009-s2l1" if DATA else None
 needs_multiviewx = pytest.mark.skipif(

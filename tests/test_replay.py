@@ -12,16 +12,10 @@ import pytest
 
 from services.replay import Grid, ReplayError, read_wildtrack, replay
 
-
-def _data_root() -> Path | None:
-    for root in (Path(__file__).resolve().parents[1].parent / "shared" / "data",
-                 Path("/work/shared/data")):
-        if root.is_dir():
-            return root
-    return None
+from shared_data import data_root
 
 
-DATA = _data_root()
+DATA = data_root()
 SAMPLE = DATA / "multiviewx-sample" if DATA else None
 pytestmark = pytest.mark.skipif(SAMPLE is None or not SAMPLE.is_dir(),
                                 reason="the MultiviewX sample (shared/data/multiviewx-sample) "
@@ -69,7 +63,7 @@ def test_cli_replay_prints_the_table_and_writes_the_json(sample_replay):
 @pytest.mark.xfail(strict=True, reason="the issue's target is not reached: with the "
                    "sensor model's occlusion misses (a camera detects ~45 % of MultiviewX's "
                    "crowd), box noise and false positives, the distributed manager links "
-                   "and merges wrongly at 2 fps; ground-plane MOTA is 10-35 over seeds "
+                   "and merges wrongly at 2 fps; ground-plane MOTA is 11-29 over seeds 0-4 "
                    "(annotated boxes as perfect detections: 85)")
 def test_cli_replay_reaches_the_target_mota(sample_replay):
     res, path = sample_replay
