@@ -111,8 +111,9 @@ def ground_plane_measurements(camera: CalibratedCamera, boxes: np.ndarray,
     relative error of the depth, whose variance is the position covariance along the
     optical axis' ground direction.
 
-    Boxes under ``MIN_BOX_PX`` (see :func:`cylinder_measurements`) and boxes whose foot
-    point lies above the horizon (no ground under it) are dropped.
+    Dropped: boxes under ``MIN_BOX_PX`` (see :func:`cylinder_measurements`), boxes cut
+    by the image's lower edge (``BORDER_PX``: no foot point in view) and boxes whose
+    foot point lies above the horizon (no ground under it).
     """
     boxes = np.asarray(boxes, dtype=float).reshape(-1, 4)
     features = np.asarray(features, dtype=np.float32)
