@@ -316,8 +316,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
     grid = Grid(args.grid_origin, args.cell, args.grid_width, args.unit, args.grid_height)
     dataset = read_wildtrack(args.dataset, grid)
     rec = replay(dataset, grid, args.seed, args.fps,
-                 progress=None if args.quiet else Progress(f"replay {Path(args.dataset).name}"))
-    print(f"{rec.dataset}  format={args.format}  seed={rec.seed}  frames={rec.frames}  "
+                 progress=None if args.quiet else Progress(f"replay {Path(args.dataset).name}"),
+                 detector=args.detector)
+    print(f"{rec.dataset}  format={args.format}  detector={rec.detector}  seed={rec.seed}  "
+          f"frames={rec.frames}  "
           f"{rec.frame_rate_hz:g} fps  cameras={len(rec.graph)}")
     print("\n".join(score_lines(rec.metrics)))
     print(f"foot points of lone annotated boxes: median {rec.foot_point_error_m:.3f} m from "
@@ -560,6 +562,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="world unit of the grid and the extrinsics (default m; WILDTRACK: cm)")
     rp.add_argument("--fps", type=_positive_float, default=2.0, metavar="HZ",
                     help="annotated frames per second (default 2, as both datasets)")
+    rp.add_argument("--detector", choices=("sensor", "annotations"), default="sensor",
+                    help="sensor: the annotated boxes through the sensor model (misses, "
+                         "noise, false positives; default); annotations: the annotated "
+                         "boxes as a perfect detector")
     rp.add_argument("--seed", type=int, default=0, help="the sensor model's noise")
     rp.add_argument("--json", metavar="PATH", help="write the metrics as JSON")
     rp.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -57,6 +57,10 @@ from .metrics import GroundPlaneAccumulator, ImagePlaneAccumulator, median_score
 from .pipeline import distributed_step
 
 FORMATS = ("wildtrack",)
+#: What turns annotated boxes into detections: the sensor model, or the annotations
+#: themselves as a perfect detector (every box, exact, with noise-free re-ID features),
+#: which separates what the tracker does from what the sensor model withholds.
+DETECTORS = ("sensor", "annotations")
 UNITS_M = {"m": 1.0, "cm": 0.01}
 #: Annotation rate of MultiviewX and WILDTRACK (frames per second).
 ANNOTATION_RATE_HZ = 2.0
@@ -258,11 +262,13 @@ class ReplayRecord:
     graph: dict[str, list[str]]
     metrics: dict
     foot_point_error_m: float  # median, isolated annotated boxes: the calibration check
+    detector: str = "sensor"
     message_bytes: dict = field(default_factory=dict)
     seconds: float = 0.0
 
     def summary(self) -> dict:
-        return {"dataset": self.dataset, "format": "wildtrack", "seed": self.seed,
+        return {"dataset": self.dataset, "format": "wildtrack", "detector": self.detector,
+                "seed": self.seed,
                 "frames": self.frames, "frame_rate_hz": self.frame_rate_hz,
                 "grid": {"origin": list(self.grid.origin), "cell": self.grid.cell,
                          "width": self.grid.width, "unit": self.grid.unit,
@@ -300,8 +306,12 @@ def foot_point_error(dataset: Dataset) -> float:
 def replay(dataset: Dataset, grid: Grid, seed: int = 0,
            rate_hz: float = ANNOTATION_RATE_HZ, model: SensorModel = SensorModel(),
            config: TrackerConfig | None = None,
-           progress: Callable[[int, int], None] | None = None) -> ReplayRecord:
-    """Detect, track and score every annotated frame (see the module docstring)."""
+           progress: Callable[[int, int], None] | None = None,
+           detector: str = "sensor") -> ReplayRecord:
+    """Detect (``detector``, see ``DETECTORS``), track and score every annotated frame
+    (see the module docstring)."""
+    if detector not in DETECTORS:
+        raise ReplayError(f"--detector: must be one of {', '.join(DETECTORS)}, got {detector!r}")
     start = _time.perf_counter()
     error = foot_point_error(dataset)
     if not error <= GRID_CHECK_M:
@@ -329,7 +339,7 @@ def replay(dataset: Dataset, grid: Grid, seed: int = 0,
         t = k / rate_hz
         observations = {}
         for v, (c, cam) in enumerate(cameras.items()):
-            observations[c] = _detections(sensors[c], cam, frame, v)
+            observations[c] = _detections(sensors[c], cam, frame, v, detector == "sensor")
         frame_bytes, frame_trackers = distributed_step(trackers, graph, k, t, observations)
         sent_bytes, sent_trackers = sent_bytes + frame_bytes, sent_trackers + frame_trackers
         estimates = {c: tr.estimates() for c, tr in trackers.items()}
@@ -348,22 +358,26 @@ def replay(dataset: Dataset, grid: Grid, seed: int = 0,
                "ground_plane": ground.score().as_dict()}
     n = len(dataset.frames)
     return ReplayRecord(
-        str(dataset.root), seed, n, rate_hz, grid, graph, metrics, error,
+        str(dataset.root), seed, n, rate_hz, grid, graph, metrics, error, detector,
         {"bytes_per_tracker": sent_bytes / sent_trackers if sent_trackers else 0.0,
          "bytes_per_frame_per_camera": sent_bytes / max(n * len(cameras), 1)},
         _time.perf_counter() - start)
 
 
 def _detections(sensor: CameraSensor, cam: CalibratedCamera, frame: AnnotatedFrame,
-                view: int) -> tuple:
-    """One camera's observation of an annotated frame: the sensor model on the
+                view: int, sensed: bool = True) -> tuple:
+    """One camera's observation of an annotated frame, as (camera, boxes, None,
+    features): no depth reaches the tracker.  ``sensed``: the sensor model on the
     annotated boxes of the people it shows (depth and range from their annotated
-    positions, for occlusion order and the range limit), as (camera, boxes, None,
-    features): no depth reaches the tracker."""
+    positions, for occlusion order and the range limit); otherwise the annotated boxes
+    themselves with noise-free features."""
     shown = np.flatnonzero(np.isfinite(frame.boxes[:, view, 0]))
     base = np.column_stack([frame.positions[shown], np.zeros(len(shown))])
-    depth = cam.to_camera(base)[:, 2]
     phi = viewing_angles(cam, base, np.zeros(len(shown)))
+    if not sensed:
+        return (cam, frame.boxes[shown, view], None,
+                sensor.appearance.clean(frame.ids[shown], phi).astype(np.float32))
+    depth = cam.to_camera(base)[:, 2]
     det = sensor.detect(cam, frame.ids[shown], frame.boxes[shown, view], depth,
                         cam.distance_to(base), phi)
     return cam, det.boxes, None, det.features

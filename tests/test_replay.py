@@ -64,11 +64,26 @@ def test_cli_replay_prints_the_table_and_writes_the_json(sample_replay):
                    "sensor model's occlusion misses (a camera detects ~45 % of MultiviewX's "
                    "crowd), box noise and false positives, the distributed manager links "
                    "and merges wrongly at 2 fps; ground-plane MOTA is 11-29 over seeds 0-4 "
-                   "(annotated boxes as perfect detections: 85)")
+                   "(annotated boxes as perfect detections: 82, the next test)")
 def test_cli_replay_reaches_the_target_mota(sample_replay):
     res, path = sample_replay
     assert res.returncode == 0, res.stderr
     assert json.loads(path.read_text())["tracking"]["ground_plane"]["mota"] >= TARGET_MOTA
+
+
+def test_cli_replay_of_perfect_detections_reaches_the_target_mota(tmp_path):
+    """The annotated boxes as the detector (every box, exact, clean features): what the
+    calibration, the ground-plane measurements and the distributed tracker do without
+    the sensor model's misses and noise.  The first frame is all misses (trackers are
+    confirmed at their second detection): 44 of the 434 ground-truth positions."""
+    res = _ommatidia("replay", str(SAMPLE), "--detector", "annotations", "--json",
+                     str(tmp_path / "m.json"), "--quiet", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    data = json.loads((tmp_path / "m.json").read_text())
+    assert data["detector"] == "annotations"
+    ground = data["tracking"]["ground_plane"]
+    assert ground["mota"] >= TARGET_MOTA and ground["idf1"] >= 85
+    assert data["tracking"]["image_plane"]["median"]["mota"] >= 70
 
 
 def test_cli_replay_bad_inputs_name_what_is_wrong(tmp_path):
