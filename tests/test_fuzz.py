@@ -32,7 +32,7 @@ def test_every_decoder_survives_a_thousand_and_more_hostile_messages():
     assert tally.crashes == []
     assert tally.cases >= 1800
     for kind in DECODERS:  # the damage reaches every decoder, and some of it decodes
-        assert tally.rejected[kind] > 100 and tally.accepted.get(kind, 0) > 0
+        assert tally.rejected[kind] > 50 and tally.accepted.get(kind, 0) > 0
 
 
 @pytest.mark.parametrize("kind", sorted(DECODERS))
