@@ -8,7 +8,9 @@ are wall-clock on a shared machine: read the ratios, not the absolute values.
 
 from __future__ import annotations
 
+import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from protocol import as_json_bytes, decode, encode
@@ -152,7 +154,6 @@ def fault_sweep(scene: str = "street-busy", frames: int | None = None,
     neighbours as deployed agents do (not `up`'s reproducible 2 s)."""
     import json
     import subprocess
-    import sys
     import tempfile
     lines = [f"transport faults, {scene}, seed {seed}, deadline {deadline_ms:.0f} ms, "
              "every process on this machine",
@@ -175,4 +176,85 @@ def fault_sweep(scene: str = "street-busy", frames: int | None = None,
                          f"{ground['idf1']:6.1f} {image['mota']:10.1f} {image['idf1']:6.1f} "
                          f"{wall:7.0f}")
             print(lines[-1], file=sys.stderr, flush=True)
+    return "\n".join(lines)
+
+
+def _faulted_run(scene: str, seed: int, frames: int | None, deadline_ms: float,
+                 actions: dict[int, Callable]) -> dict:
+    """One `up`-like run built here (router, evaluator, cameras, sim) so that faults can
+    be timed by frame: ``actions[k](mesh)`` runs once the truth of frame k is out."""
+    import json
+    import queue
+    import tempfile
+
+    from protocol import decode_truth, keys
+
+    from .mesh import MeshSettings, open_session
+    from .up import LocalMesh
+
+    site = load_site(scene)
+    seen: queue.Queue[int] = queue.Queue()
+    mesh = LocalMesh()
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            if mesh.start_router() is None:
+                raise RuntimeError(f"the router did not come up on {mesh.endpoint}")
+            evaluator = mesh.start("evaluator", "evaluate", scene, "--quiet",
+                                   "--json", f"{tmp}/run.json", "--idle-timeout", "60")
+            for cam in site.cameras:
+                mesh.start(cam.id, "camera", scene, "--id", cam.id,
+                           "--deadline-ms", str(deadline_ms))
+            session = open_session(MeshSettings(connect=(mesh.endpoint,)))
+            watch = session.declare_subscriber(
+                keys.truth(site.name), lambda s: seen.put(decode_truth(s.payload.to_bytes()).frame))
+            mesh.start("sim", "sim", scene, "--no-drones", "--seed", str(seed),
+                       *(["--frames", str(frames)] if frames else []))
+            pending = dict(sorted(actions.items()))
+            while pending and evaluator.proc.poll() is None:
+                try:
+                    frame = seen.get(timeout=1.0)
+                except queue.Empty:
+                    continue
+                for at in [k for k in pending if k <= frame]:
+                    pending.pop(at)(mesh)
+            evaluator.proc.wait(900)
+            watch.undeclare()
+            session.close()
+        finally:
+            mesh.stop()
+        return json.loads(Path(f"{tmp}/run.json").read_text())["tracking"]
+
+
+def _kill(name: str) -> Callable:
+    def act(mesh) -> None:
+        import os
+        import signal
+        child = next(c for c in mesh.children if c.name == name)
+        os.kill(child.proc.pid, signal.SIGKILL)
+        child.proc.wait()
+    return act
+
+
+def _revive(name: str) -> Callable:
+    return lambda mesh: mesh.restart(next(c for c in mesh.children if c.name == name))
+
+
+def restart_report(scene: str = "street-busy", seed: int = 0, frames: int | None = None,
+                   deadline_ms: float = 100.0) -> str:
+    """Issue 6's fault report: the metrics with no fault, with cam2 killed (SIGKILL) at
+    frame 150 and started again at frame 200, and with the router killed and restarted
+    at frame 150."""
+    runs = {"no fault": {},
+            "cam2 killed at 150, back at 200": {150: _kill("cam2"), 200: _revive("cam2")},
+            "router killed and restarted at 150":
+                {150: lambda mesh: (_kill("router")(mesh), _revive("router")(mesh))}}
+    lines = [f"agent and router restarts, {scene}, seed {seed}, deadline {deadline_ms:.0f} ms",
+             f"{'run':>36s} {'ground MOTA':>11s} {'IDF1':>6s} {'frames':>6s} "
+             f"{'cam2 MOTA':>9s} {'IDF1':>6s}"]
+    for label, actions in runs.items():
+        scores = _faulted_run(scene, seed, frames, deadline_ms, actions)
+        ground, cam2 = scores["ground_plane"], scores["image_plane"]["per_camera"]["cam2"]
+        lines.append(f"{label:>36s} {ground['mota']:11.1f} {ground['idf1']:6.1f} "
+                     f"{ground['num_frames']:6d} {cam2['mota']:9.1f} {cam2['idf1']:6.1f}")
+        print(lines[-1], file=sys.stderr, flush=True)
     return "\n".join(lines)

@@ -261,6 +261,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
               f"actor a drone runs, {ms['torch']:.3f} ms with torch in the same run "
               f"(paper: 5 ms)")
         return 0
+    if args.restarts:
+        from .benchmark import restart_report
+        print(restart_report(args.scene, args.seed, args.frames), flush=True)
+        return 0
     if args.faults:
         from .benchmark import fault_sweep
         print(fault_sweep(args.scene, args.frames, seed=args.seed), flush=True)
@@ -588,6 +592,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="latency over the mesh for 3 and 12 camera processes instead")
     bench.add_argument("--policy", action="store_true",
                        help="the viewpoint policy's inference time per decision")
+    bench.add_argument("--restarts", action="store_true",
+                       help="metrics with no fault, cam2 killed at frame 150 and back at "
+                            "200, the router killed and restarted at 150")
     bench.add_argument("--faults", action="store_true",
                        help="MOTA / IDF1 over the mesh with 0-50 %% of the messages between "
                             "agents lost, or 100-300 ms late")
