@@ -31,8 +31,9 @@ def children_of(pid: int) -> list[tuple[int, list[str]]]:
     return found
 
 
-@pytest.mark.parametrize("victim", ["cam2", "router"])
-def test_up_restarts_what_was_killed_and_completes_the_run(tmp_path, victim):
+def run_and_kill(tmp_path, victim: str) -> tuple[subprocess.Popen, str, dict]:
+    """`up --restart` on street-sparse with ``victim`` SIGKILLed at frame 30: the
+    process, what it said, and its JSON."""
     out = tmp_path / "run.json"
     up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "street-sparse",
                            "--frames", str(FRAMES), "--restart", "--deadline-ms", "100",
@@ -52,8 +53,7 @@ def test_up_restarts_what_was_killed_and_completes_the_run(tmp_path, victim):
         while frame() < 30 and up.poll() is None and time.monotonic() < give_up:
             time.sleep(0.1)
         target = [pid for pid, cmd in children_of(up.pid)
-                  if (victim == "router" and cmd[3:4] == ["router"])
-                  or (cmd[3:4] == ["camera"] and victim in cmd)]
+                  if (cmd[3:4] == [victim]) or (cmd[3:4] == ["camera"] and victim in cmd)]
         assert len(target) == 1, children_of(up.pid)
         os.kill(target[0], signal.SIGKILL)
         up.wait(240)
@@ -61,10 +61,15 @@ def test_up_restarts_what_was_killed_and_completes_the_run(tmp_path, victim):
         if up.poll() is None:
             up.kill()
     reader.join(5)
-    text = "".join(said)
+    return up, "".join(said), json.loads(out.read_text())
+
+
+@pytest.mark.parametrize("victim", ["cam2", "router"])
+def test_up_restarts_what_was_killed_and_completes_the_run(tmp_path, victim):
+    up, text, summary = run_and_kill(tmp_path, victim)
     assert up.returncode == 0, text[-3000:]
     assert f"up: {victim} exited with code -9; restarting it" in text
-    scores = json.loads(out.read_text())["tracking"]
+    scores = summary["tracking"]
     # a camera's death costs only its own frames; the router's, the frame (or two) in
     # flight when it died, which reached nobody
     assert scores["ground_plane"]["num_frames"] >= (FRAMES if victim == "cam2" else FRAMES - 2)
@@ -72,3 +77,13 @@ def test_up_restarts_what_was_killed_and_completes_the_run(tmp_path, victim):
     if victim == "cam2":  # it missed frames while down, then tracked again
         cam2 = scores["image_plane"]["per_camera"]["cam2"]
         assert 0 < cam2["fn"] and cam2["recall"] > 50
+
+
+def test_a_dead_simulator_ends_the_run_with_the_metrics_of_what_was_seen(tmp_path):
+    """The sim is not restarted (its world would start again from frame 0): `up` stops
+    everything, and the evaluator scores the frames it had, marked interrupted."""
+    up, text, summary = run_and_kill(tmp_path, "sim")
+    assert up.returncode != 0 and "up: sim exited with code -9; stopping everything" in text
+    assert summary["interrupted"] is True
+    assert 25 <= summary["tracking"]["ground_plane"]["num_frames"] < FRAMES
+    assert summary["tracking"]["ground_plane"]["mota"] > 85
