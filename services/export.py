@@ -36,10 +36,11 @@ FrameTracks = dict[int, tuple[np.ndarray, np.ndarray]]
 
 
 class TrackFileError(ValueError):
-    """A track file could not be parsed; ``path`` and ``line`` (1-based) say where."""
+    """A track file could not be parsed; ``path`` and ``line`` (1-based; 0 where the
+    format has no line to point at, such as an XML element's attribute) say where."""
 
     def __init__(self, path: str | Path, line: int, reason: str) -> None:
-        super().__init__(f"{path}:{line}: {reason}")
+        super().__init__(f"{path}:{line}: {reason}" if line else f"{path}: {reason}")
         self.path = Path(path)
         self.line = line
         self.reason = reason

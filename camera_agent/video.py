@@ -1,0 +1,332 @@
+"""A real camera's front end: frames, person detections and appearance features.
+
+What the simulator's sensor gives a :class:`camera_agent.manager.CameraTracker`, a live
+camera has to compute: this module reads frames (a video file, a folder of images, or an
+RTSP/HTTP stream through OpenCV), finds people in them (an ONNX detector run by
+onnxruntime, or OpenCV's HOG) and describes each box (an HSV colour histogram, or an
+ONNX re-identification network).  Each part checks its file when it is built, so a bad
+path is one :class:`VideoError` naming it, before any frame is processed.
+
+Boxes are ``(x1, y1, x2, y2)`` pixels and images OpenCV's BGR ``uint8``, as everywhere
+in the project; features are L2-normalised rows, which the tracker's cosine distances
+(eq. 9) assume.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator, Protocol
+
+import cv2
+import numpy as np
+
+#: What an image folder's frames may be stored as.
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
+#: Sources opened as network streams rather than files.
+STREAM_SCHEMES = ("rtsp://", "rtsps://", "http://", "https://")
+#: The frame rate assumed for an image folder, or a stream that does not say (PETS: 10).
+DEFAULT_FPS = 10.0
+
+
+class VideoError(Exception):
+    """A frame source, detector or feature model that cannot be used; the message names
+    the file (or stream) and says why."""
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One image of a source: its index from 0, its time in seconds and the BGR pixels."""
+
+    index: int
+    time: float
+    image: np.ndarray
+
+
+class FrameSource:
+    """Frames of a video file, a folder of images (in file-name order) or a stream.
+
+    A file's or folder's frame ``k`` is at ``k / fps`` seconds, so a recorded sequence
+    runs the same however fast it is processed; a stream's frames are stamped with the
+    time they arrive, since a live camera does not wait for a slow tracker (frames it
+    sent meanwhile are simply not seen).  The first frame is read when the source is
+    opened: a file OpenCV cannot decode fails here, not mid-run.
+    """
+
+    def __init__(self, spec: str | Path, fps: float | None = None):
+        self.spec = str(spec)
+        self.live = self.spec.lower().startswith(STREAM_SCHEMES)
+        path = Path(self.spec)
+        self._paths: list[Path] | None = None
+        self._capture = None
+        if not self.live and not path.exists():
+            raise VideoError(f"{self.spec}: no such file or folder")
+        if path.is_dir():
+            self._paths = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+            if not self._paths:
+                raise VideoError(f"{self.spec}: a folder with no images "
+                                 f"({', '.join(IMAGE_SUFFIXES)})")
+            self.fps = fps or DEFAULT_FPS
+            self.frame_count: int | None = len(self._paths)
+            first = self._read_image(0)
+        else:
+            self._capture = cv2.VideoCapture(self.spec)
+            ok, first = self._capture.read() if self._capture.isOpened() else (False, None)
+            if not ok:
+                self._capture.release()
+                what = "cannot open the stream" if self.live else "not a video OpenCV can read"
+                raise VideoError(f"{self.spec}: {what}")
+            self.fps = fps or self._capture.get(cv2.CAP_PROP_FPS) or DEFAULT_FPS
+            count = int(self._capture.get(cv2.CAP_PROP_FRAME_COUNT))
+            self.frame_count = count if count > 0 and not self.live else None
+        self._first = first
+        self.height, self.width = first.shape[:2]
+
+    def _read_image(self, k: int) -> np.ndarray:
+        image = cv2.imread(str(self._paths[k]), cv2.IMREAD_COLOR)
+        if image is None:
+            raise VideoError(f"{self._paths[k]}: not an image OpenCV can read")
+        return image
+
+    def frames(self, limit: int | None = None) -> Iterator[Frame]:
+        """The source's frames, at most ``limit``; a source is read once."""
+        start = time.monotonic()
+        image, k = self._first, 0
+        self._first = None
+        if image is None:
+            raise VideoError(f"{self.spec}: the frames were read already")
+        while image is not None and (limit is None or k < limit):
+            stamp = time.monotonic() - start if self.live else k / self.fps
+            yield Frame(k, stamp, image)
+            k += 1
+            image = self._next(k)
+        self.close()
+
+    def _next(self, k: int) -> np.ndarray | None:
+        if self._paths is not None:
+            return self._read_image(k) if k < len(self._paths) else None
+        ok, image = self._capture.read()
+        return image if ok else None
+
+    def close(self) -> None:
+        if self._capture is not None:
+            self._capture.release()
+
+
+class Detector(Protocol):
+    """A person detector: boxes ``(n, 4)`` and their scores ``(n,)`` in one BGR image."""
+
+    def detect(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+def _onnx_session(path: str | Path, what: str):
+    """An onnxruntime CPU session of ``path``, or a :class:`VideoError` naming it."""
+    import onnxruntime as ort
+    if not Path(path).is_file():
+        raise VideoError(f"{path}: no such {what} model")
+    options = ort.SessionOptions()
+    options.log_severity_level = 3  # the graph optimiser's warnings are not the user's
+    try:
+        return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    except Exception as err:  # onnxruntime raises its own, unexported, exception types
+        raise VideoError(f"{path}: not an ONNX model onnxruntime can run ({err})") from None
+
+
+class OnnxDetector:
+    """An SSD-style detector exported from the TensorFlow Object Detection API (the
+    shared SSDLite MobileNetV2): uint8 RGB images ``(N, H, W, 3)`` in, normalised
+    ``(ymin, xmin, ymax, xmax)`` boxes, scores and COCO classes out, non-maximum
+    suppression done inside the graph.
+
+    SSD's smallest anchors are a fifth of the input's height, and the people of a
+    surveillance view are smaller: PETS's walkers are about 80 of 576 pixels, which the
+    network finds but places loosely (on PETS at IoU 0.5, recall 0.67 and precision
+    0.75 on the whole frame).  So the frame is cut into ``tiles`` (columns, rows) that
+    overlap by ``overlap`` of a tile, run as one batch, in which a person is larger
+    relative to the anchors: two side-by-side tiles gave recall 0.77 and precision 0.88
+    at IoU 0.5 for twice the network time (2 x 2 tiles: 0.81 and 0.78, 4 x the time).
+    A box that touches a tile's inner edge is a person cut by it, whom the neighbouring
+    tile sees whole (the overlap is wider than a person), so it is dropped; boxes of the
+    overlap that both tiles found are merged by non-maximum suppression at ``nms_iou``.
+
+    ``input_size`` (width, height) is what each tile is resized to: the network was
+    trained at 300 x 300, and larger inputs did not find more people on PETS."""
+
+    PERSON = 1  # COCO class id
+    EDGE_PX = 2.0  # a box this close to a tile's inner edge was cut by it
+
+    def __init__(self, path: str | Path, input_size: tuple[int, int] = (300, 300),
+                 score_threshold: float = 0.3, tiles: tuple[int, int] = (2, 1),
+                 overlap: float = 0.2, nms_iou: float = 0.5):
+        self.session = _onnx_session(path, "detector")
+        names = {o.name.split(":")[0]: o.name for o in self.session.get_outputs()}
+        wanted = ("detection_boxes", "detection_scores", "detection_classes")
+        missing = [w for w in wanted if w not in names]
+        inputs = self.session.get_inputs()
+        if missing or len(inputs) != 1 or inputs[0].type != "tensor(uint8)":
+            raise VideoError(f"{path}: not an SSD detector with a uint8 image input and "
+                             f"outputs {', '.join(wanted)}")
+        self.input_name = inputs[0].name
+        self.output_names = [names[w] for w in wanted]
+        self.input_size = tuple(int(v) for v in input_size)
+        self.score_threshold = score_threshold
+        self.tiles, self.overlap, self.nms_iou = tiles, overlap, nms_iou
+
+    def _tile_origins(self, width: int, height: int) -> tuple[np.ndarray, int, int]:
+        """Top-left corners ``(k, 2)`` of the tiles and the tiles' width and height."""
+        (nx, ny), ov = self.tiles, self.overlap
+        tw, th = int(np.ceil(width / (nx - (nx - 1) * ov))), int(np.ceil(height / (ny - (ny - 1) * ov)))
+        xs = np.round(np.linspace(0, width - tw, nx)).astype(int)
+        ys = np.round(np.linspace(0, height - th, ny)).astype(int)
+        return np.array([(x, y) for y in ys for x in xs]), tw, th
+
+    def detect(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        h, w = image.shape[:2]
+        origins, tw, th = self._tile_origins(w, h)
+        batch = np.stack([cv2.resize(image[y:y + th, x:x + tw], self.input_size,
+                                     interpolation=cv2.INTER_AREA) for x, y in origins])
+        boxes, scores, classes = self.session.run(
+            self.output_names, {self.input_name: np.ascontiguousarray(batch[..., ::-1])})
+        keep = (classes.astype(int) == self.PERSON) & (scores >= self.score_threshold)
+        tile, _ = np.nonzero(keep)
+        yx = boxes[keep]
+        x0, y0 = origins[tile, 0], origins[tile, 1]
+        xyxy = np.stack([x0 + yx[:, 1] * tw, y0 + yx[:, 0] * th,
+                         x0 + yx[:, 3] * tw, y0 + yx[:, 2] * th], axis=1)
+        inner = ((x0 > 0) & (xyxy[:, 0] - x0 < self.EDGE_PX)
+                 | (x0 + tw < w) & (x0 + tw - xyxy[:, 2] < self.EDGE_PX)
+                 | (y0 > 0) & (xyxy[:, 1] - y0 < self.EDGE_PX)
+                 | (y0 + th < h) & (y0 + th - xyxy[:, 3] < self.EDGE_PX))
+        xyxy, score = xyxy[~inner].astype(float), scores[keep][~inner].astype(float)
+        if len(origins) > 1 and len(xyxy) > 1:
+            kept = cv2.dnn.NMSBoxes(np.column_stack([xyxy[:, :2], xyxy[:, 2:] - xyxy[:, :2]]
+                                                    ).tolist(), score.tolist(), 0.0, self.nms_iou)
+            kept = np.sort(np.asarray(kept, dtype=int).reshape(-1))
+            xyxy, score = xyxy[kept], score[kept]
+        return xyxy, score
+
+
+class HogDetector:
+    """OpenCV's HOG + linear SVM people detector (Dalal-Triggs), for when no model file
+    is at hand.  Slower and less complete than the ONNX detector (on PETS about 170 ms a
+    frame at recall 0.5), and gone from OpenCV 5, which moved it out of the main
+    modules: there it is a :class:`VideoError` asking for a model.  Its windows have a margin of about an eighth of their size
+    around the person on each side, which the returned boxes drop so that they fit the
+    body as ground-truth boxes do."""
+
+    MARGIN = (0.125, 0.1)  # fraction of the window's width and height on each side
+
+    def __init__(self, score_threshold: float = 0.3):
+        if not hasattr(cv2, "HOGDescriptor"):
+            raise VideoError(f"hog: OpenCV {cv2.__version__} has no HOG people detector; "
+                             f"give an ONNX detector model instead")
+        self.hog = cv2.HOGDescriptor()
+        self.hog.setSVMDetector(cv2.HOGDescriptor_getDefaultPeopleDetector())
+        self.score_threshold = score_threshold
+
+    def detect(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        rects, weights = self.hog.detectMultiScale(image, winStride=(8, 8), scale=1.05)
+        rects = np.asarray(rects, dtype=float).reshape(-1, 4)
+        scores = np.asarray(weights, dtype=float).reshape(-1)
+        keep = scores >= self.score_threshold
+        x, y, w, h = rects[keep].T
+        mx, my = self.MARGIN[0] * w, self.MARGIN[1] * h
+        return np.stack([x + mx, y + my, x + w - mx, y + h - my], axis=1), scores[keep]
+
+
+class FeatureExtractor(Protocol):
+    """Appearance features ``(n, dim)``, L2-normalised, of ``n`` boxes in a BGR image."""
+
+    dim: int
+
+    def features(self, image: np.ndarray, boxes: np.ndarray) -> np.ndarray: ...
+
+
+def _l2_normalised(rows: np.ndarray) -> np.ndarray:
+    norm = np.linalg.norm(rows, axis=1, keepdims=True)
+    return (rows / np.maximum(norm, 1e-12)).astype(np.float32)
+
+
+def _crop_boxes(boxes: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Integer boxes inside the image, at least one pixel each way."""
+    b = np.round(np.asarray(boxes, dtype=float).reshape(-1, 4)).astype(int)
+    b[:, [0, 2]] = np.clip(b[:, [0, 2]], 0, width - 1)
+    b[:, [1, 3]] = np.clip(b[:, [1, 3]], 0, height - 1)
+    b[:, 2:] = np.maximum(b[:, 2:], b[:, :2] + 1)
+    return b
+
+
+class HsvHistogram:
+    """A colour histogram of a person: hue x saturation x value, separately for the
+    upper and the lower half of the body (shirt and trousers tell people apart where
+    one histogram of the whole box mixes them), over the central part of the box only
+    (a detection box has background at its sides).  Each half's histogram sums to one,
+    so a far person's few pixels weigh as much as a near one's; the two are concatenated
+    and L2-normalised.  Hue bins are many and value bins few: lighting changes value
+    along the walk, hue much less."""
+
+    def __init__(self, bins: tuple[int, int, int] = (8, 4, 3), inset: float = 0.2):
+        self.bins = bins
+        self.inset = inset  # fraction of the box width left out on each side
+        self.dim = 2 * int(np.prod(bins))
+
+    def features(self, image: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+        hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
+        h, w = image.shape[:2]
+        b = _crop_boxes(boxes, w, h)
+        out = np.zeros((len(b), self.dim))
+        ranges = [0, 180, 0, 256, 0, 256]
+        half = self.dim // 2
+        for k, (x1, y1, x2, y2) in enumerate(b):
+            dx = int(self.inset * (x2 - x1))
+            body = hsv[y1:y2, x1 + dx:max(x2 - dx, x1 + dx + 1)]
+            middle = max(len(body) // 2, 1)
+            for part, rows in enumerate((body[:middle], body[middle:])):
+                if rows.size == 0:
+                    continue
+                hist = cv2.calcHist([rows], [0, 1, 2], None, list(self.bins), ranges)
+                out[k, part * half:(part + 1) * half] = hist.ravel() / max(hist.sum(), 1.0)
+        return _l2_normalised(out)
+
+
+class OnnxReid:
+    """A person re-identification network (e.g. OSNet exported to ONNX): crops resized
+    to the network's input, RGB, ImageNet mean and standard deviation, in the layout its
+    input declares (NCHW or NHWC, found by where the 3 channels are); its output row is
+    the feature, L2-normalised.  The crop size and the feature size are read from the
+    model, so any such network fits without options."""
+
+    MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
+    STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
+
+    def __init__(self, path: str | Path):
+        self.session = _onnx_session(path, "re-identification")
+        inp, out = self.session.get_inputs()[0], self.session.get_outputs()[0]
+        shape = inp.shape
+        if len(shape) != 4 or 3 not in shape[1:] or not all(
+                isinstance(s, int) for s in shape[1:]) or not isinstance(out.shape[-1], int):
+            raise VideoError(f"{path}: a re-identification model needs a fixed image input "
+                             f"(N, 3, H, W) or (N, H, W, 3) and a fixed feature size; this "
+                             f"one has input {shape} and output {out.shape}")
+        self.channels_first = shape[1] == 3
+        height, width = shape[2:4] if self.channels_first else shape[1:3]
+        self.size = (int(width), int(height))
+        self.input_name, self.output_name = inp.name, out.name
+        self.dim = int(out.shape[-1])
+        self.batch = shape[0] if isinstance(shape[0], int) else None  # None: any
+
+    def features(self, image: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+        h, w = image.shape[:2]
+        b = _crop_boxes(boxes, w, h)
+        if len(b) == 0:
+            return np.zeros((0, self.dim), dtype=np.float32)
+        crops = np.stack([cv2.resize(image[y1:y2, x1:x2], self.size) for x1, y1, x2, y2 in b])
+        batch = (crops[..., ::-1].astype(np.float32) / 255.0 - self.MEAN) / self.STD
+        if self.channels_first:
+            batch = batch.transpose(0, 3, 1, 2)
+        step = self.batch or len(batch)  # a model exported for a fixed batch takes that many
+        out = [self.session.run([self.output_name],
+                                {self.input_name: np.ascontiguousarray(batch[i:i + step])})[0]
+               for i in range(0, len(batch), step)]
+        return _l2_normalised(np.concatenate(out).reshape(len(b), -1))

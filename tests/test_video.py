@@ -1,0 +1,237 @@
+"""A real camera's front end and `ommatidia video`: frame sources, the detectors, the
+appearance features, the ground-truth readers, clear errors, and PETS 2009 end to end."""
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from camera_agent.video import (FrameSource, HogDetector, HsvHistogram, OnnxDetector,
+                                OnnxReid, VideoError)
+from services.export import TrackFileError, write_mot_boxes
+from services.ground_truth import read_cvml_boxes, read_ground_truth
+from services.metrics import iou_matrix
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = next((p for p in (REPO.parent / "shared" / "data", Path("/work/shared/data"))
+             if p.is_dir()), REPO.parent / "shared" / "data")
+PETS = DATA / "pets2009-s2l1"
+VIDEO, PETS_GT, PETS_CAMERA = PETS / "vtest.avi", PETS / "PETS2009-S2L1.xml", PETS / "View_001.xml"
+MODEL = DATA / "models" / "ssdlite_mobilenet_v2_coco.onnx"
+
+
+def needs(*paths: Path):
+    missing = [str(p) for p in paths if not p.exists()]
+    return pytest.mark.skipif(bool(missing), reason=f"shared data missing: {', '.join(missing)}")
+
+
+@pytest.fixture(autouse=True)
+def one_thread(monkeypatch):
+    """The test machine's 2 cores are shared: OpenCV and onnxruntime on one thread each."""
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    yield
+    cv2.setNumThreads(threads)
+
+
+CVML = """<?xml version="1.0" encoding="utf-8"?>
+<dataset>
+   <frame number="0">
+      <objectlist>
+         <object id="9"><box h="80" w="30" xc="100" yc="200"/></object>
+         <object id="15"><box h="40.5" w="20" xc="10.5" yc="20.25"/></object>
+      </objectlist>
+      <grouplist>
+         <group id="1"><box h="100" w="100" xc="60" yc="100"/></group>
+      </grouplist>
+   </frame>
+   <frame number="2">
+      <objectlist/>
+   </frame>
+   <frame number="1">
+      <objectlist>
+         <object id="9"><box h="80" w="30" xc="102" yc="201"/></object>
+      </objectlist>
+   </frame>
+</dataset>
+"""
+
+
+def test_cvml_boxes_are_corners_of_persons_by_frame(tmp_path):
+    path = tmp_path / "gt.xml"
+    path.write_text(CVML)
+    frames = read_cvml_boxes(path)
+    assert list(frames) == [0, 1, 2]  # sorted, empty frames kept
+    ids, boxes = frames[0]
+    assert ids.tolist() == [9, 15]  # the group's box is not a person
+    np.testing.assert_allclose(boxes, [[85, 160, 115, 240], [0.5, 0.0, 20.5, 40.5]])
+    assert frames[2][0].size == 0 and frames[2][1].shape == (0, 4)
+    assert read_ground_truth(path)[1][0].tolist() == [9]
+
+
+def test_motchallenge_ground_truth_reads_by_suffix(tmp_path):
+    path = tmp_path / "gt.txt"
+    write_mot_boxes(path, [(0, 3, 10.0, 20.0, 40.0, 100.0), (5, 3, 12.0, 20.0, 42.0, 100.0)])
+    frames = read_ground_truth(path)
+    assert list(frames) == [0, 5]
+    np.testing.assert_allclose(frames[5][1], [[12, 20, 42, 100]], atol=1e-3)
+
+
+@pytest.mark.parametrize("text, says", [
+    ("<dataset><frame number='0'><objectlist>", "not well-formed XML"),
+    ("<annotation/>", "<dataset> root"),
+    ("<dataset><frame number='0'><objectlist><object id='1'><box xc='1' yc='2' w='x' h='4'/>"
+     "</object></objectlist></frame></dataset>", "w='x'"),
+    ("<dataset><frame number='zero'/></dataset>", "number='zero'"),
+])
+def test_bad_cvml_files_are_named(tmp_path, text, says):
+    path = tmp_path / "bad.xml"
+    path.write_text(text)
+    with pytest.raises(TrackFileError, match="bad.xml") as err:
+        read_cvml_boxes(path)
+    assert says in str(err.value)
+
+
+def test_missing_ground_truth_is_named(tmp_path):
+    with pytest.raises(TrackFileError, match="nothing.xml: no such ground-truth file"):
+        read_ground_truth(tmp_path / "nothing.xml")
+
+
+@needs(PETS_GT)
+def test_pets_ground_truth_counts():
+    frames = read_ground_truth(PETS_GT)
+    assert len(frames) == 795 and min(frames) == 0 and max(frames) == 794
+    assert len({int(i) for ids, _ in frames.values() for i in ids}) == 19
+    assert sum(len(ids) for ids, _ in frames.values()) == 4650
+    boxes = np.concatenate([b for _, b in frames.values()])
+    assert (boxes[:, 2] > boxes[:, 0]).all() and (boxes[:, 3] > boxes[:, 1]).all()
+
+
+# -- frame sources ----------------------------------------------------------------------
+def _images(folder: Path, n: int) -> list[np.ndarray]:
+    folder.mkdir()
+    images = [np.full((48, 64, 3), 20 * k, dtype=np.uint8) for k in range(n)]
+    for k, image in enumerate(images):
+        cv2.imwrite(str(folder / f"frame_{k:03d}.png"), image)
+    (folder / "notes.txt").write_text("not a frame")
+    return images
+
+
+def test_image_folder_source_in_name_order(tmp_path):
+    images = _images(tmp_path / "frames", 4)
+    source = FrameSource(tmp_path / "frames", fps=5.0)
+    assert (source.width, source.height, source.frame_count) == (64, 48, 4)
+    frames = list(source.frames())
+    assert [f.index for f in frames] == [0, 1, 2, 3]
+    assert [f.time for f in frames] == [0.0, 0.2, 0.4, 0.6]
+    for frame, image in zip(frames, images):
+        np.testing.assert_array_equal(frame.image, image)
+    assert len(list(FrameSource(tmp_path / "frames").frames(limit=2))) == 2
+
+
+@needs(VIDEO)
+def test_video_file_source():
+    source = FrameSource(VIDEO)
+    assert (source.width, source.height, source.fps, source.frame_count) == (768, 576, 10.0, 795)
+    frames = list(source.frames(limit=3))
+    assert [f.index for f in frames] == [0, 1, 2]
+    assert frames[1].time == pytest.approx(0.1)
+    assert frames[0].image.shape == (576, 768, 3) and frames[0].image.dtype == np.uint8
+
+
+def test_missing_and_unreadable_sources_are_named(tmp_path):
+    with pytest.raises(VideoError, match="nowhere.avi: no such file"):
+        FrameSource(tmp_path / "nowhere.avi")
+    (tmp_path / "broken.avi").write_bytes(b"not a video at all")
+    with pytest.raises(VideoError, match="broken.avi: not a video OpenCV can read"):
+        FrameSource(tmp_path / "broken.avi")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(VideoError, match="empty: a folder with no images"):
+        FrameSource(tmp_path / "empty")
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "0.png").write_bytes(b"no png")
+    with pytest.raises(VideoError, match="0.png: not an image"):
+        FrameSource(tmp_path / "bad")
+
+
+# -- detectors and features -------------------------------------------------------------
+@pytest.fixture(scope="module")
+def pets_frames():
+    if not (VIDEO.exists() and PETS_GT.exists()):
+        pytest.skip(f"shared data missing: {VIDEO} or {PETS_GT}")
+    truth = read_ground_truth(PETS_GT)
+    frames = [f for f in FrameSource(VIDEO).frames(limit=201) if f.index % 50 == 0]
+    return [(f.image, truth[f.index][1]) for f in frames]
+
+
+def _found(boxes: np.ndarray, truth: np.ndarray, iou: float = 0.5) -> float:
+    """Fraction of the true boxes that some detection overlaps by ``iou``."""
+    return float((iou_matrix(truth, boxes).max(axis=1, initial=0) >= iou).mean())
+
+
+@needs(MODEL)
+def test_onnx_detector_finds_the_people_of_pets(pets_frames):
+    detector = OnnxDetector(MODEL, score_threshold=0.2)
+    found, somebody = [], []
+    for image, truth in pets_frames:
+        boxes, scores = detector.detect(image)
+        assert boxes.shape == (len(scores), 4) and (scores >= 0.2).all()
+        found.extend(iou_matrix(truth, boxes).max(axis=1, initial=0) >= 0.3)
+        somebody.extend(iou_matrix(boxes, truth).max(axis=1) >= 0.3)
+    assert np.mean(found) >= 0.6 and np.mean(somebody) >= 0.9
+
+
+@needs(MODEL)
+def test_tiles_find_more_than_the_whole_frame(pets_frames):
+    tiled, whole = OnnxDetector(MODEL, tiles=(2, 1)), OnnxDetector(MODEL, tiles=(1, 1))
+    found = [(_found(tiled.detect(i)[0], t), _found(whole.detect(i)[0], t)) for i, t in pets_frames]
+    assert np.mean([a for a, _ in found]) > np.mean([b for _, b in found])
+
+
+@pytest.mark.skipif(not hasattr(cv2, "HOGDescriptor"), reason="this OpenCV has no HOG")
+def test_hog_detector_boxes_are_inside_its_windows():
+    image = np.zeros((256, 128, 3), dtype=np.uint8)
+    cv2.rectangle(image, (44, 40), (84, 220), (200, 200, 200), -1)  # a pale upright blob
+    boxes, scores = HogDetector(score_threshold=-10).detect(image)  # every window it has
+    assert boxes.shape == (len(scores), 4)
+    assert ((boxes[:, 2] - boxes[:, 0]) / (boxes[:, 3] - boxes[:, 1]) < 0.5).all()
+
+
+@pytest.mark.skipif(hasattr(cv2, "HOGDescriptor"), reason="this OpenCV has HOG")
+def test_no_hog_is_a_clear_error():
+    with pytest.raises(VideoError, match="no HOG people detector"):
+        HogDetector()
+
+
+def test_missing_and_wrong_models_are_named(tmp_path):
+    with pytest.raises(VideoError, match="none.onnx: no such detector model"):
+        OnnxDetector(tmp_path / "none.onnx")
+    (tmp_path / "junk.onnx").write_bytes(b"\x00junk")
+    with pytest.raises(VideoError, match="junk.onnx: not an ONNX model"):
+        OnnxDetector(tmp_path / "junk.onnx")
+    with pytest.raises(VideoError, match="none.onnx: no such re-identification model"):
+        OnnxReid(tmp_path / "none.onnx")
+
+
+@needs(MODEL)
+def test_a_detector_is_not_a_reid_model():
+    with pytest.raises(VideoError, match="fixed image input"):
+        OnnxReid(MODEL)
+
+
+def test_hsv_histograms_are_unit_vectors_that_tell_colours_apart():
+    image = np.zeros((100, 200, 3), dtype=np.uint8)
+    image[:, :100] = (0, 0, 200)    # a red person on the left,
+    image[:, 100:] = (200, 0, 0)    # a blue one on the right
+    image[50:, 100:] = (0, 200, 0)  # who wears green trousers
+    extractor = HsvHistogram()
+    boxes = np.array([[10, 0, 90, 100], [20, 5, 80, 95], [110, 0, 190, 100], [-5, 90, 3, 140]])
+    feats = extractor.features(image, boxes)
+    assert feats.shape == (4, extractor.dim) and feats.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(feats, axis=1), 1.0, rtol=1e-5)
+    assert feats[0] @ feats[1] == pytest.approx(1.0)  # one colour, any crop of it
+    assert feats[0] @ feats[2] < 0.1                  # other colours
+    top, bottom = np.split(feats[2], 2)
+    assert top @ bottom < 0.1  # shirt and trousers are described apart
+    assert extractor.features(image, np.zeros((0, 4))).shape == (0, extractor.dim)
