@@ -8,10 +8,13 @@ import sys
 import time
 from pathlib import Path
 
+from camera_agent.calibration import CalibrationError
+from camera_agent.video import VideoError
 from drone_agent.beliefs import CLASSIFIED_THRESHOLD
 from drone_agent.viewpoints import DEFAULT_POLICY, POLICIES, PolicyError, ViewpointChooser
 from sim_bridge.site import SiteError, load_site
 
+from .export import TrackFileError
 from .mesh import MeshError
 from .pipeline import MODES, RunRecord, run_scene
 
@@ -287,6 +290,27 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_video(args: argparse.Namespace) -> int:
+    from .video import metrics_table, open_video_run, run_video
+    run = open_video_run(args)  # every file checked before the first frame
+    label = f"video {Path(args.video).name}"
+    total = args.frames or run.source.frame_count
+    rec = run_video(run.source, run.detector, run.extractor, run.camera, run.tracker,
+                    run.truth, args.frames, run.writer,
+                    None if args.quiet or not total else Progress(label))
+    if rec.interrupted:
+        print(f"interrupted: the scores below cover the first {rec.frames} frames",
+              file=sys.stderr)
+    print(metrics_table(rec))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(rec.summary(), indent=2))
+        print(f"metrics: {args.json}")
+    if args.output:
+        print(f"annotated video: {args.output}")
+    return 130 if rec.interrupted else 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from .report import SEQUENCES, main_report
     scenes = args.scenes.split(",") if args.scenes else SEQUENCES
@@ -492,6 +516,38 @@ def build_parser() -> argparse.ArgumentParser:
                     help="redo the cloning and ignore an existing PPO checkpoint")
     tp.set_defaults(func=cmd_train_policy)
 
+    video = sub.add_parser("video", help="track people in a real camera's video (file, "
+                           "image folder or RTSP/HTTP stream) and score it")
+    video.add_argument("video", help="video file, folder of images, or rtsp:// / http:// URL")
+    video.add_argument("--calibration", required=True, metavar="FILE",
+                       help="the camera's calibration (Tsai XML, as PETS 2009's View_001.xml)"
+                            ", to put the detections on the ground plane")
+    video.add_argument("--detector", default="hog", metavar="MODEL",
+                       help="person detector: an SSD ONNX model (as the shared "
+                            "ssdlite_mobilenet_v2_coco.onnx) or 'hog', OpenCV's HOG (default)")
+    video.add_argument("--score-threshold", type=float, default=None, metavar="S",
+                       help="least detection score kept (default: the detector's, "
+                            "0.2 for an ONNX model, 0.3 for HOG)")
+    video.add_argument("--tiles", type=_tiles, default=(2, 1), metavar="CxR",
+                       help="an ONNX detector runs on C x R overlapping tiles of the frame, "
+                            "where small people are better found (default 2x1)")
+    video.add_argument("--reid", metavar="MODEL", default=None,
+                       help="an ONNX re-identification model for the appearance features "
+                            "(default: HSV colour histograms)")
+    video.add_argument("--gt", metavar="FILE",
+                       help="ground truth to score against: CAVIAR/CVML XML (PETS 2009) "
+                            "or MOTChallenge txt")
+    video.add_argument("--frames", type=_positive, default=None,
+                       help="process at most N frames")
+    video.add_argument("--fps", type=float, default=None,
+                       help="frame rate of an image folder (default 10) or to override the "
+                            "video's")
+    video.add_argument("--json", metavar="PATH", help="write the metrics as JSON")
+    video.add_argument("--output", metavar="MP4", help="write the frames with the tracks "
+                       "drawn (box and id) as an MP4 video")
+    video.add_argument("--quiet", action="store_true", help="no progress bar")
+    video.set_defaults(func=cmd_video)
+
     rep = sub.add_parser("report", help="all sequences x modes x seeds, mean, as a table")
     rep.add_argument("--seeds", type=_positive, default=5)
     rep.add_argument("--jobs", type=_positive, default=2)
@@ -524,6 +580,18 @@ def _integer_at_least(minimum: int):
     return parse
 
 
+def _tiles(text: str) -> tuple[int, int]:
+    """An argparse type: ``CxR``, columns and rows of detector tiles, each at least 1."""
+    try:
+        columns, rows = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected columns x rows such as 2x1, "
+                                         f"got {text!r}") from None
+    if columns < 1 or rows < 1:
+        raise argparse.ArgumentTypeError(f"expected at least one tile each way, got {text!r}")
+    return columns, rows
+
+
 _positive = _integer_at_least(1)
 _non_negative = _integer_at_least(0)
 
@@ -542,6 +610,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ommatidia: {err}", file=sys.stderr)
         return 1
     except PolicyError as err:
+        print(f"ommatidia: {err}", file=sys.stderr)
+        return 2
+    except (VideoError, CalibrationError, TrackFileError) as err:
+        # a file of `ommatidia video` (video, model, calibration, ground truth, output)
         print(f"ommatidia: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
