@@ -127,6 +127,10 @@ def _onnx_session(path: str | Path, what: str):
         raise VideoError(f"{path}: no such {what} model")
     options = ort.SessionOptions()
     options.log_severity_level = 3  # the graph optimiser's warnings are not the user's
+    # Idle worker threads spin by default, waiting for the next operator: on a loaded
+    # 2-core machine they take the cores from the rest of the frame (measured 2.4 x the
+    # wall time of a detection with spinning on).
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     try:
         return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
     except Exception as err:  # onnxruntime raises its own, unexported, exception types

@@ -235,3 +235,75 @@ def test_hsv_histograms_are_unit_vectors_that_tell_colours_apart():
     top, bottom = np.split(feats[2], 2)
     assert top @ bottom < 0.1  # shirt and trousers are described apart
     assert extractor.features(image, np.zeros((0, 4))).shape == (0, extractor.dim)
+
+
+# -- `ommatidia video` ------------------------------------------------------------------
+def _video_cli(*args: str) -> int:
+    from services.cli import main
+    return main(["video", *map(str, args)])
+
+
+@needs(VIDEO, PETS_GT, PETS_CAMERA, MODEL)
+def test_video_cli_tracks_the_start_of_pets(tmp_path, capsys):
+    """The first 100 frames of PETS 2009 S2.L1 end to end; the whole sequence scores
+    MOTA 74, IDF1 67 at IoU 0.5 (the README), the bars here leave room for a slower
+    or different machine's onnxruntime."""
+    import json
+    out, metrics = tmp_path / "tracks.mp4", tmp_path / "run" / "metrics.json"
+    assert _video_cli(VIDEO, "--calibration", PETS_CAMERA, "--detector", MODEL, "--gt",
+                      PETS_GT, "--frames", 100, "--json", metrics, "--output", out,
+                      "--quiet") == 0
+    printed = capsys.readouterr().out
+    assert "IoU 0.5" in printed and "IoU 0.3" in printed and "frames per second" in printed
+    summary = json.loads(metrics.read_text())
+    assert summary["frames"] == 100 and summary["fps"] > 0
+    strict, loose = summary["image_plane"]["iou_0.5"], summary["image_plane"]["iou_0.3"]
+    assert strict["mota"] >= 55 and strict["idf1"] >= 55
+    assert loose["mota"] >= strict["mota"] and strict["num_frames"] == 100
+    video = cv2.VideoCapture(str(out))
+    assert video.get(cv2.CAP_PROP_FRAME_COUNT) == 100
+    assert (video.get(cv2.CAP_PROP_FRAME_WIDTH), video.get(cv2.CAP_PROP_FRAME_HEIGHT)) == (768, 576)
+
+
+@pytest.fixture
+def frames_768(tmp_path):
+    """Two blank frames of PETS's size, as an image folder."""
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k in range(2):
+        cv2.imwrite(str(folder / f"{k}.png"), np.zeros((576, 768, 3), dtype=np.uint8))
+    return folder
+
+
+def _fails_naming(capsys, name: str, *args) -> str:
+    assert _video_cli(*args) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ommatidia: ") and name in err and "Traceback" not in err
+    return err
+
+
+@needs(PETS_CAMERA)
+def test_video_cli_errors_name_the_file_before_any_frame(tmp_path, capsys, frames_768):
+    out = tmp_path / "out.mp4"
+    _fails_naming(capsys, "missing.avi: no such file", tmp_path / "missing.avi",
+                  "--calibration", PETS_CAMERA, "--output", out)
+    (tmp_path / "junk.avi").write_bytes(b"junk")
+    _fails_naming(capsys, "junk.avi: not a video", tmp_path / "junk.avi",
+                  "--calibration", PETS_CAMERA)
+    _fails_naming(capsys, "none.onnx: no such detector model", frames_768,
+                  "--calibration", PETS_CAMERA, "--detector", tmp_path / "none.onnx",
+                  "--output", out)
+    _fails_naming(capsys, "gt.xml: no such ground-truth file", frames_768, "--calibration",
+                  PETS_CAMERA, "--detector", MODEL, "--gt", tmp_path / "gt.xml")
+    assert not out.exists()  # nothing was processed
+    (tmp_path / "small").mkdir()
+    cv2.imwrite(str(tmp_path / "small" / "0.png"), np.zeros((48, 64, 3), dtype=np.uint8))
+    _fails_naming(capsys, "calibrated for 768x576 images, but the video's are 64x48",
+                  tmp_path / "small", "--calibration", PETS_CAMERA)
+
+
+def test_video_cli_bad_calibration_is_named(tmp_path, capsys, frames_768):
+    _fails_naming(capsys, "nothing.xml: calibration file not found", frames_768,
+                  "--calibration", tmp_path / "nothing.xml")
+    (tmp_path / "cam.xml").write_text("<Camera><Geometry width='768'/></Camera>")
+    _fails_naming(capsys, "cam.xml", frames_768, "--calibration", tmp_path / "cam.xml")
