@@ -148,20 +148,27 @@ class OnnxDetector:
     network finds but places loosely (on PETS at IoU 0.5, recall 0.67 and precision
     0.75 on the whole frame).  So the frame is cut into ``tiles`` (columns, rows) that
     overlap by ``overlap`` of a tile, run as one batch, in which a person is larger
-    relative to the anchors: two side-by-side tiles gave recall 0.77 and precision 0.88
-    at IoU 0.5 for twice the network time (2 x 2 tiles: 0.81 and 0.78, 4 x the time).
-    A box that touches a tile's inner edge is a person cut by it, whom the neighbouring
-    tile sees whole (the overlap is wider than a person), so it is dropped; boxes of the
-    overlap that both tiles found are merged by non-maximum suppression at ``nms_iou``.
+    relative to the anchors: two side-by-side tiles gave recall 0.80 and precision 0.90
+    at IoU 0.5 (score 0.2) for twice the network time (2 x 2 tiles: 0.81 and 0.78, for
+    4 x the time).  A box that touches a tile's inner edge is a person cut by it, whom
+    the neighbouring tile sees whole (the overlap is wider than a person), so it is
+    dropped; boxes of the overlap that both tiles found are merged by non-maximum
+    suppression at ``nms_iou``.
 
     ``input_size`` (width, height) is what each tile is resized to: the network was
-    trained at 300 x 300, and larger inputs did not find more people on PETS."""
+    trained at 300 x 300, and larger inputs did not find more people on PETS.  Tiles
+    are resized bilinearly: area averaging cost more and found fewer (recall 0.78).
+
+    ``score_threshold``: 0.2 rather than the usual 0.3 or 0.5, since the tracker's births
+    after three associations filter what it lets through; on PETS it found more people
+    than 0.3 (recall 0.80 against 0.73, precision 0.90 against 0.91) and the tracks
+    scored higher."""
 
     PERSON = 1  # COCO class id
     EDGE_PX = 2.0  # a box this close to a tile's inner edge was cut by it
 
     def __init__(self, path: str | Path, input_size: tuple[int, int] = (300, 300),
-                 score_threshold: float = 0.3, tiles: tuple[int, int] = (2, 1),
+                 score_threshold: float = 0.2, tiles: tuple[int, int] = (2, 1),
                  overlap: float = 0.2, nms_iou: float = 0.5):
         self.session = _onnx_session(path, "detector")
         names = {o.name.split(":")[0]: o.name for o in self.session.get_outputs()}
@@ -180,7 +187,8 @@ class OnnxDetector:
     def _tile_origins(self, width: int, height: int) -> tuple[np.ndarray, int, int]:
         """Top-left corners ``(k, 2)`` of the tiles and the tiles' width and height."""
         (nx, ny), ov = self.tiles, self.overlap
-        tw, th = int(np.ceil(width / (nx - (nx - 1) * ov))), int(np.ceil(height / (ny - (ny - 1) * ov)))
+        tw = int(np.ceil(width / (nx - (nx - 1) * ov)))
+        th = int(np.ceil(height / (ny - (ny - 1) * ov)))
         xs = np.round(np.linspace(0, width - tw, nx)).astype(int)
         ys = np.round(np.linspace(0, height - th, ny)).astype(int)
         return np.array([(x, y) for y in ys for x in xs]), tw, th
@@ -189,7 +197,7 @@ class OnnxDetector:
         h, w = image.shape[:2]
         origins, tw, th = self._tile_origins(w, h)
         batch = np.stack([cv2.resize(image[y:y + th, x:x + tw], self.input_size,
-                                     interpolation=cv2.INTER_AREA) for x, y in origins])
+                                     interpolation=cv2.INTER_LINEAR) for x, y in origins])
         boxes, scores, classes = self.session.run(
             self.output_names, {self.input_name: np.ascontiguousarray(batch[..., ::-1])})
         keep = (classes.astype(int) == self.PERSON) & (scores >= self.score_threshold)
@@ -215,9 +223,9 @@ class HogDetector:
     """OpenCV's HOG + linear SVM people detector (Dalal-Triggs), for when no model file
     is at hand.  Slower and less complete than the ONNX detector (on PETS about 170 ms a
     frame at recall 0.5), and gone from OpenCV 5, which moved it out of the main
-    modules: there it is a :class:`VideoError` asking for a model.  Its windows have a margin of about an eighth of their size
-    around the person on each side, which the returned boxes drop so that they fit the
-    body as ground-truth boxes do."""
+    modules: there it is a :class:`VideoError` asking for a model.  Its windows have a
+    margin of about an eighth of their size around the person on each side, which the
+    returned boxes drop so that they fit the body as ground-truth boxes do."""
 
     MARGIN = (0.125, 0.1)  # fraction of the window's width and height on each side
 

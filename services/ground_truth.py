@@ -40,7 +40,8 @@ def read_cvml_boxes(path: str | Path) -> FrameTracks:
             xc, yc, w, h = (_attribute(path, box, k, float) for k in ("xc", "yc", "w", "h"))
             ids.append(_attribute(path, obj, "id", int))
             boxes.append((xc - w / 2, yc - h / 2, xc + w / 2, yc + h / 2))
-        frames[number] = (np.array(ids, dtype=np.int64), np.array(boxes, dtype=float).reshape(-1, 4))
+        frames[number] = (np.array(ids, dtype=np.int64),
+                          np.array(boxes, dtype=float).reshape(-1, 4))
     return dict(sorted(frames.items()))
 
 

@@ -30,24 +30,29 @@ from .metrics import ImagePlaneAccumulator
 
 #: The IoU thresholds the image-plane scores are given at.
 IOU_THRESHOLDS = (0.5, 0.3)
-#: The tracker on a real camera: the simulator's defaults (:class:`TrackerConfig`), but
-#: births after 3 associations and no track reported after 2 frames without one.  A
-#: real detector's false positives come back a frame or two on clutter, where the
-#: simulator's are scattered: a third hit keeps most of them out (on PETS, IoU 0.5:
-#: MOTA 67 -> 68.5, IDF1 65 -> 67).  A real detector also misses whole stretches of a
-#: person in a group, while the tracker's ground-plane prediction drifts off the person
-#: within a second or so; reported for 8 frames, such coasting boxes were mostly false
-#: positives (MOTA 61.5 at 8, 67 at 2).  Measured on PETS 2009 S2.L1 view 1 with the
-#: shared SSDLite at score 0.2; the appearance gate, acceleration and lifetimes were
-#: tried either side of the defaults and moved MOTA by under a point, or lowered it.
-VIDEO_TRACKER = TrackerConfig(confirm_hits=3, report_max_misses=2)
-#: The box corners' pixel noise, a fraction of the box height (the simulator's 0.05):
-#: 0.03 or 0.1 lowered IDF1 on PETS by 7 to 10 points.
+#: The tracker on a real camera: the simulator's defaults (:class:`TrackerConfig`) but
+#: for three of them, measured on PETS 2009 S2.L1 view 1 (the shared SSDLite at score
+#: 0.2, 2 x 1 tiles; IoU 0.5, MOTA / IDF1; the defaults score 66.8 / 60.1, these
+#: 74.2 / 68.6):
+#:
+#: * births after 3 associations, not 2 (72.9 / 61.6 with 2): a real detector's false
+#:   positives come back a frame or two on the same clutter, where the simulator's are
+#:   scattered;
+#: * no track reported after 2 frames without a detection, not 8 (70.6 / 62.9 with 8):
+#:   a real detector misses a person in a group for whole stretches, and the ground-
+#:   plane prediction drifts off them within a fraction of a second, so longer coasting
+#:   boxes were mostly false positives (1 and 3 frames scored within half a point);
+#: * deaths after 15 frames, 1.5 s at PETS's 10 fps, not 30 (68.6 against 63.8 IDF1,
+#:   10 and 20 frames in between): colour histograms tell people apart less well than
+#:   the simulator's re-identification features, so a tracker that comes back after a
+#:   long absence takes somebody else more often.
+#:
+#: The appearance gate (0.55 -> 0.7) and the acceleration noise (1 -> 0.5 or 2 m/s^2)
+#: lowered IDF1 by 1 to 9 points for MOTA within 2.5.
+VIDEO_TRACKER = TrackerConfig(confirm_hits=3, report_max_misses=2, max_misses=15)
+#: The box corners' pixel noise, a fraction of the box height, as in the simulator
+#: (0.03 gave 73.3 / 61.2, 0.1 gave 71.0 / 70.7: it trades MOTA for IDF1).
 VIDEO_NOISE = SensorNoise(box_noise_frac=0.05)
-#: The score an ONNX detector's boxes must reach.  With the tracker's three-hit births
-#: to filter them, 0.2 found more of PETS's people than 0.3 (IoU 0.5 recall 0.78 vs
-#: 0.70 on tiled frames, precision 0.90 vs 0.91) and scored higher.
-ONNX_SCORE_THRESHOLD = 0.2
 
 
 @dataclass
@@ -131,11 +136,12 @@ def open_camera(calibration: str, width: int, height: int):
 
 def open_detector(spec: str, score_threshold: float | None, tiles: tuple[int, int]
                   ) -> Detector:
-    """``hog`` for OpenCV's HOG, else an ONNX model's path."""
+    """``hog`` for OpenCV's HOG, else an ONNX model's path; ``score_threshold`` None:
+    the detector's own default."""
+    threshold = {} if score_threshold is None else {"score_threshold": score_threshold}
     if spec.lower() == "hog":
-        return HogDetector() if score_threshold is None else HogDetector(score_threshold)
-    return OnnxDetector(spec, score_threshold=ONNX_SCORE_THRESHOLD if score_threshold is None
-                        else score_threshold, tiles=tiles)
+        return HogDetector(**threshold)
+    return OnnxDetector(spec, tiles=tiles, **threshold)
 
 
 def open_video_run(args) -> VideoRun:
@@ -155,8 +161,8 @@ def open_video_run(args) -> VideoRun:
 
 
 def run_video(source: FrameSource, detector: Detector, extractor: FeatureExtractor,
-              camera, tracker: CameraTracker, truth: FrameTracks | None = None, frames: int | None = None,
-              writer: TrackVideoWriter | None = None,
+              camera, tracker: CameraTracker, truth: FrameTracks | None = None,
+              frames: int | None = None, writer: TrackVideoWriter | None = None,
               progress: Callable[[int, int], None] | None = None) -> VideoRecord:
     """Track one camera's frames (at most ``frames``) and score the tracks' boxes
     against ``truth``.
@@ -166,9 +172,9 @@ def run_video(source: FrameSource, detector: Detector, extractor: FeatureExtract
     not the detection it was associated with: it covers the frames the detector missed
     the person in (the filter's prediction) and its size is filtered over many
     detections, where a single SSD box is loose.  On PETS at IoU 0.5 the projected
-    boxes scored MOTA 68.5 against 65 for the associated detections (which only cover
-    detected frames: 30 % more misses), IDF1 67 against 63; the detection box where
-    there is one and the cylinder elsewhere scored as the cylinder alone.
+    boxes scored MOTA 74.2, IDF1 68.6; the associated detections 68.0 and 65.3 (they
+    cover only detected frames: 50 % more misses); the detection where there is one and
+    the cylinder elsewhere 70.6 and 67.1.
 
     A single camera has no neighbours: each frame is ``observe`` then ``fuse`` with no
     messages, the camera cycle of the in-process pipeline's single-view mode.  Ctrl-C
@@ -176,7 +182,7 @@ def run_video(source: FrameSource, detector: Detector, extractor: FeatureExtract
     scores = {t: ImagePlaneAccumulator(t) for t in IOU_THRESHOLDS} if truth is not None else {}
     empty = (np.zeros(0, dtype=np.int64), np.zeros((0, 4)))
     total = frames or source.frame_count or 0
-    seconds = dict.fromkeys(("detector", "features", "tracker", "writer"), 0.0)
+    seconds = dict.fromkeys(("detector", "features", "tracker", "scoring"), 0.0)
     done, interrupted = 0, False
     wall = time.perf_counter()
     try:
@@ -228,5 +234,5 @@ def metrics_table(rec: VideoRecord) -> str:
     lines.append(f"{rec.fps:.1f} frames per second ({t['total'] / 1e3:.1f} s): per frame "
                  f"detector {t['detector_per_frame']:.1f} ms, features "
                  f"{t['features_per_frame']:.1f} ms, tracker {t['tracker_per_frame']:.1f} ms, "
-                 f"scoring and video {t['writer_per_frame']:.1f} ms")
+                 f"scoring and video {t['scoring_per_frame']:.1f} ms")
     return "\n".join(lines)
