@@ -520,8 +520,9 @@ def build_parser() -> argparse.ArgumentParser:
                            "image folder or RTSP/HTTP stream) and score it")
     video.add_argument("video", help="video file, folder of images, or rtsp:// / http:// URL")
     video.add_argument("--calibration", required=True, metavar="FILE",
-                       help="the camera's calibration (Tsai XML, as PETS 2009's View_001.xml)"
-                            ", to put the detections on the ground plane")
+                       help="the camera's calibration, to put the detections on the ground "
+                            "plane: a Tsai XML file (PETS 2009's View_001.xml) or "
+                            "INTRINSIC,EXTRINSIC OpenCV files (metres)")
     video.add_argument("--detector", default="hog", metavar="MODEL",
                        help="person detector: an SSD ONNX model (as the shared "
                             "ssdlite_mobilenet_v2_coco.onnx) or 'hog', OpenCV's HOG (default)")
@@ -537,9 +538,9 @@ def build_parser() -> argparse.ArgumentParser:
     video.add_argument("--gt", metavar="FILE",
                        help="ground truth to score against: CAVIAR/CVML XML (PETS 2009) "
                             "or MOTChallenge txt")
-    video.add_argument("--frames", type=_positive, default=None,
+    video.add_argument("--frames", type=_positive, default=None, metavar="N",
                        help="process at most N frames")
-    video.add_argument("--fps", type=float, default=None,
+    video.add_argument("--fps", type=float, default=None, metavar="F",
                        help="frame rate of an image folder (default 10) or to override the "
                             "video's")
     video.add_argument("--json", metavar="PATH", help="write the metrics as JSON")

@@ -27,8 +27,9 @@ def needs(*paths: Path):
 
 
 @pytest.fixture(autouse=True)
-def one_thread(monkeypatch):
-    """The test machine's 2 cores are shared: OpenCV and onnxruntime on one thread each."""
+def one_thread():
+    """The test machine's 2 cores are shared: OpenCV's resizing and colour conversions
+    on one thread, so that they do not contend with onnxruntime's."""
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     yield
