@@ -24,6 +24,10 @@ MIN_BOX_PX = 1.0
 #: plane z = 0, which real ground is only to within a few centimetres.  It also keeps R
 #: invertible, since the ground projection itself leaves z no freedom.
 GROUND_Z_STD = 0.05
+#: A box whose bottom is this close to the image's lower edge was cut by it: its
+#: bottom is the border, not the feet, and the ground under it is not where the person
+#: stands (metres off for people near the camera).
+BORDER_PX = 1.0
 #: Floor (m^2) of the width and height variances, so that R stays invertible.
 SIZE_VAR_FLOOR = 1e-4
 
@@ -107,13 +111,15 @@ def ground_plane_measurements(camera: CalibratedCamera, boxes: np.ndarray,
     relative error of the depth, whose variance is the position covariance along the
     optical axis' ground direction.
 
-    Boxes under ``MIN_BOX_PX`` (see :func:`cylinder_measurements`) and boxes whose foot
-    point lies above the horizon (no ground under it) are dropped.
+    Dropped: boxes under ``MIN_BOX_PX`` (see :func:`cylinder_measurements`), boxes cut
+    by the image's lower edge (``BORDER_PX``: no foot point in view) and boxes whose
+    foot point lies above the horizon (no ground under it).
     """
     boxes = np.asarray(boxes, dtype=float).reshape(-1, 4)
     features = np.asarray(features, dtype=np.float32)
     cyl, depth = camera.ground_cylinders(boxes)
-    usable = _wide_enough(boxes) & np.isfinite(cyl).all(axis=1) & (depth > 0)
+    usable = (_wide_enough(boxes) & np.isfinite(cyl).all(axis=1) & (depth > 0)
+              & (boxes[:, 3] < camera.height - BORDER_PX))
     detections = np.flatnonzero(usable)
     boxes, features, cyl, depth = (boxes[detections], features[detections], cyl[detections],
                                    depth[detections])

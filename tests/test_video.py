@@ -12,10 +12,9 @@ from camera_agent.video import (FrameSource, HogDetector, HsvHistogram, OnnxDete
 from services.export import TrackFileError, write_mot_boxes
 from services.ground_truth import read_cvml_boxes, read_ground_truth
 from services.metrics import iou_matrix
+from shared_data import data_root
 
-REPO = Path(__file__).resolve().parents[1]
-DATA = next((p for p in (REPO.parent / "shared" / "data", Path("/work/shared/data"))
-             if p.is_dir()), REPO.parent / "shared" / "data")
+DATA = data_root() or Path(__file__).resolve().parents[1].parent / "shared" / "data"
 PETS = DATA / "pets2009-s2l1"
 VIDEO, PETS_GT, PETS_CAMERA = PETS / "vtest.avi", PETS / "PETS2009-S2L1.xml", PETS / "View_001.xml"
 MODEL = DATA / "models" / "ssdlite_mobilenet_v2_coco.onnx"
