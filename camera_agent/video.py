@@ -161,8 +161,8 @@ class OnnxDetector:
 
     ``score_threshold``: 0.2 rather than the usual 0.3 or 0.5, since the tracker's births
     after three associations filter what it lets through; on PETS it found more people
-    than 0.3 (recall 0.80 against 0.73, precision 0.90 against 0.91) and the tracks
-    scored higher."""
+    than 0.3 (recall 0.80 against 0.73, precision 0.90 against 0.91) and the tracks'
+    MOTA was higher (74.1 against 72.9 at IoU 0.5; IDF1 68.3 against 71.3)."""
 
     PERSON = 1  # COCO class id
     EDGE_PX = 2.0  # a box this close to a tile's inner edge was cut by it

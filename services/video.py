@@ -32,26 +32,28 @@ from .metrics import ImagePlaneAccumulator
 IOU_THRESHOLDS = (0.5, 0.3)
 #: The tracker on a real camera: the simulator's defaults (:class:`TrackerConfig`) but
 #: for three of them, measured on PETS 2009 S2.L1 view 1 (the shared SSDLite at score
-#: 0.2, 2 x 1 tiles; IoU 0.5, MOTA / IDF1; the defaults score 66.8 / 60.1, these
-#: 74.2 / 68.6):
+#: 0.2, 2 x 1 tiles; IoU 0.5, MOTA / IDF1; the defaults score 66.5 / 60.5, these
+#: 74.1 / 68.3):
 #:
-#: * births after 3 associations, not 2 (72.9 / 61.6 with 2): a real detector's false
+#: * births after 3 associations, not 2 (72.7 / 65.9 with 2): a real detector's false
 #:   positives come back a frame or two on the same clutter, where the simulator's are
 #:   scattered;
-#: * no track reported after 2 frames without a detection, not 8 (70.6 / 62.9 with 8):
+#: * no track reported after 2 frames without a detection, not 8 (70.6 / 67.4 with 8):
 #:   a real detector misses a person in a group for whole stretches, and the ground-
 #:   plane prediction drifts off them within a fraction of a second, so longer coasting
 #:   boxes were mostly false positives (1 and 3 frames scored within half a point);
-#: * deaths after 15 frames, 1.5 s at PETS's 10 fps, not 30 (68.6 against 63.8 IDF1,
-#:   10 and 20 frames in between): colour histograms tell people apart less well than
-#:   the simulator's re-identification features, so a tracker that comes back after a
-#:   long absence takes somebody else more often.
+#: * deaths after 15 frames, 1.5 s at PETS's 10 fps, not 30 (IDF1 68.3 against 64.3,
+#:   MOTA alike): colour histograms tell people apart less well than the simulator's
+#:   re-identification features, so a tracker that comes back after a long absence
+#:   takes somebody else more often.  IDF1 moves by 3 points between neighbouring
+#:   settings (10 and 20 frames: 65.3, 65.1), so this is a measurement, not a sharp
+#:   optimum.
 #:
-#: The appearance gate (0.55 -> 0.7) and the acceleration noise (1 -> 0.5 or 2 m/s^2)
-#: lowered IDF1 by 1 to 9 points for MOTA within 2.5.
+#: The appearance gate (0.55 -> 0.7) changed nothing; the acceleration noise (1 -> 0.5
+#: or 2 m/s^2) lowered IDF1 by 5 to 11 points.
 VIDEO_TRACKER = TrackerConfig(confirm_hits=3, report_max_misses=2, max_misses=15)
 #: The box corners' pixel noise, a fraction of the box height, as in the simulator
-#: (0.03 gave 73.3 / 61.2, 0.1 gave 71.0 / 70.7: it trades MOTA for IDF1).
+#: (0.03 gave 72.9 / 60.6, 0.1 gave 71.1 / 70.9: it trades MOTA for IDF1).
 VIDEO_NOISE = SensorNoise(box_noise_frac=0.05)
 
 
@@ -172,9 +174,9 @@ def run_video(source: FrameSource, detector: Detector, extractor: FeatureExtract
     not the detection it was associated with: it covers the frames the detector missed
     the person in (the filter's prediction) and its size is filtered over many
     detections, where a single SSD box is loose.  On PETS at IoU 0.5 the projected
-    boxes scored MOTA 74.2, IDF1 68.6; the associated detections 68.0 and 65.3 (they
+    boxes scored MOTA 74.1, IDF1 68.3; the associated detections 67.1 and 65.3 (they
     cover only detected frames: 50 % more misses); the detection where there is one and
-    the cylinder elsewhere 70.6 and 67.1.
+    the cylinder elsewhere 69.8 and 67.0.
 
     A single camera has no neighbours: each frame is ``observe`` then ``fuse`` with no
     messages, the camera cycle of the in-process pipeline's single-view mode.  Ctrl-C
