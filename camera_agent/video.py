@@ -49,9 +49,10 @@ class FrameSource:
 
     A file's or folder's frame ``k`` is at ``k / fps`` seconds, so a recorded sequence
     runs the same however fast it is processed; a stream's frames are stamped with the
-    time they arrive, since a live camera does not wait for a slow tracker (frames it
-    sent meanwhile are simply not seen).  The first frame is read when the source is
-    opened: a file OpenCV cannot decode fails here, not mid-run.
+    time they are read, since a live camera does not wait for a slow tracker and the
+    filter's motion model needs the real time between the frames it is given.  The
+    first frame is read when the source is opened: a file OpenCV cannot decode fails
+    here, not mid-run.
     """
 
     def __init__(self, spec: str | Path, fps: float | None = None):
@@ -316,17 +317,20 @@ class OnnxReid:
         self.session = _onnx_session(path, "re-identification")
         inp, out = self.session.get_inputs()[0], self.session.get_outputs()[0]
         shape = inp.shape
-        if len(shape) != 4 or 3 not in shape[1:] or not all(
-                isinstance(s, int) for s in shape[1:]) or not isinstance(out.shape[-1], int):
+        usable = (len(shape) == 4 and 3 in shape[1:]
+                  and (shape[0] == 1 or not isinstance(shape[0], int))  # 1, or any (named)
+                  and all(isinstance(s, int) for s in shape[1:])
+                  and isinstance(out.shape[-1], int))
+        if not usable:
             raise VideoError(f"{path}: a re-identification model needs a fixed image input "
-                             f"(N, 3, H, W) or (N, H, W, 3) and a fixed feature size; this "
-                             f"one has input {shape} and output {out.shape}")
+                             f"(N or 1, 3, H, W) or (N or 1, H, W, 3) and a fixed feature "
+                             f"size; this one has input {shape} and output {out.shape}")
         self.channels_first = shape[1] == 3
         height, width = shape[2:4] if self.channels_first else shape[1:3]
         self.size = (int(width), int(height))
         self.input_name, self.output_name = inp.name, out.name
         self.dim = int(out.shape[-1])
-        self.batch = shape[0] if isinstance(shape[0], int) else None  # None: any
+        self.one_at_a_time = shape[0] == 1  # else any batch size (a named dimension)
 
     def features(self, image: np.ndarray, boxes: np.ndarray) -> np.ndarray:
         h, w = image.shape[:2]
@@ -337,7 +341,7 @@ class OnnxReid:
         batch = (crops[..., ::-1].astype(np.float32) / 255.0 - self.MEAN) / self.STD
         if self.channels_first:
             batch = batch.transpose(0, 3, 1, 2)
-        step = self.batch or len(batch)  # a model exported for a fixed batch takes that many
+        step = 1 if self.one_at_a_time else len(batch)
         out = [self.session.run([self.output_name],
                                 {self.input_name: np.ascontiguousarray(batch[i:i + step])})[0]
                for i in range(0, len(batch), step)]

@@ -307,3 +307,49 @@ def test_video_cli_bad_calibration_is_named(tmp_path, capsys, frames_768):
                   "--calibration", tmp_path / "nothing.xml")
     (tmp_path / "cam.xml").write_text("<Camera><Geometry width='768'/></Camera>")
     _fails_naming(capsys, "cam.xml", frames_768, "--calibration", tmp_path / "cam.xml")
+
+
+class _StubReidSession:
+    """An onnxruntime session's surface: a re-id 'network' whose feature is the mean of
+    each input channel, so that what the crops went in as can be read back."""
+
+    def __init__(self, input_shape):
+        self.input_shape = input_shape
+        self.batches = []
+
+    def get_inputs(self):
+        return [type("Input", (), {"name": "images", "shape": self.input_shape})]
+
+    def get_outputs(self):
+        return [type("Output", (), {"name": "features", "shape": ["n", 3]})]
+
+    def run(self, names, feeds):
+        batch = feeds["images"]
+        self.batches.append(batch.shape)
+        axes = (2, 3) if batch.shape[1] == 3 else (1, 2)
+        return [batch.mean(axis=axes)]
+
+
+@pytest.mark.parametrize("shape, layout", [(["n", 3, 64, 32], (2, 3, 64, 32)),
+                                           ([1, 64, 32, 3], (1, 64, 32, 3))])
+def test_reid_crops_in_the_models_layout_and_size(monkeypatch, shape, layout):
+    import camera_agent.video as video
+    session = _StubReidSession(shape)
+    monkeypatch.setattr(video, "_onnx_session", lambda path, what: session)
+    reid = OnnxReid("stub.onnx")
+    assert (reid.size, reid.dim) == ((32, 64), 3)
+    image = np.zeros((100, 100, 3), dtype=np.uint8)
+    image[:, :50] = (0, 0, 255)  # red (BGR) on the left, blue on the right
+    image[:, 50:] = (255, 0, 0)
+    feats = reid.features(image, np.array([[0, 0, 40, 100], [60, 0, 100, 100]]))
+    assert session.batches[0] == layout  # a fixed batch of 1 runs crop by crop
+    np.testing.assert_allclose(np.linalg.norm(feats, axis=1), 1.0, rtol=1e-5)
+    # RGB in, ImageNet-normalised: the red crop's first channel is its largest
+    assert feats[0].argmax() == 0 and feats[1].argmax() == 2
+
+
+def test_reid_model_with_a_fixed_batch_above_one_is_refused(monkeypatch):
+    import camera_agent.video as video
+    monkeypatch.setattr(video, "_onnx_session", lambda path, what: _StubReidSession([8, 3, 64, 32]))
+    with pytest.raises(VideoError, match="stub.onnx: a re-identification model needs"):
+        OnnxReid("stub.onnx")
