@@ -15,12 +15,15 @@ in the project; features are L2-normalised rows, which the tracker's cosine dist
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator, Protocol
 
 import cv2
 import numpy as np
+
+from .measurement import SensorNoise
+from .tracks import TrackerConfig
 
 #: What an image folder's frames may be stored as.
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
@@ -28,6 +31,33 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
 STREAM_SCHEMES = ("rtsp://", "rtsps://", "http://", "https://")
 #: The frame rate assumed for an image folder, or a stream that does not say (PETS: 10).
 DEFAULT_FPS = 10.0
+
+
+#: The tracker on a real camera: the simulator's defaults (:class:`TrackerConfig`) but
+#: for three of them, measured on PETS 2009 S2.L1 view 1 (the shared SSDLite at score
+#: 0.2, 2 x 1 tiles; IoU 0.5, MOTA / IDF1; the defaults score 66.5 / 60.5, these
+#: 74.1 / 68.3):
+#:
+#: * births after 3 associations, not 2 (72.7 / 65.9 with 2): a real detector's false
+#:   positives come back a frame or two on the same clutter, where the simulator's are
+#:   scattered;
+#: * no track reported after 2 frames without a detection, not 8 (70.6 / 67.4 with 8):
+#:   a real detector misses a person in a group for whole stretches, and the ground-
+#:   plane prediction drifts off them within a fraction of a second, so longer coasting
+#:   boxes were mostly false positives (1 and 3 frames scored within half a point);
+#: * deaths after 15 frames, 1.5 s at PETS's 10 fps, not 30 (IDF1 68.3 against 64.3,
+#:   MOTA alike): colour histograms tell people apart less well than the simulator's
+#:   re-identification features, so a tracker that comes back after a long absence
+#:   takes somebody else more often.  IDF1 moves by 3 points between neighbouring
+#:   settings (10 and 20 frames: 65.3, 65.1), so this is a measurement, not a sharp
+#:   optimum.
+#:
+#: The appearance gate (0.55 -> 0.7) changed nothing; the acceleration noise (1 -> 0.5
+#: or 2 m/s^2) lowered IDF1 by 5 to 11 points.
+VIDEO_TRACKER = TrackerConfig(confirm_hits=3, report_max_misses=2, max_misses=15)
+#: The box corners' pixel noise, a fraction of the box height, as in the simulator
+#: (0.03 gave 72.9 / 60.6, 0.1 gave 71.1 / 70.9: it trades MOTA for IDF1).
+VIDEO_NOISE = SensorNoise(box_noise_frac=0.05)
 
 
 class VideoError(Exception):
@@ -346,3 +376,38 @@ class OnnxReid:
                                 {self.input_name: np.ascontiguousarray(batch[i:i + step])})[0]
                for i in range(0, len(batch), step)]
         return _l2_normalised(np.concatenate(out).reshape(len(b), -1))
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One frame's people as a tracker takes them: boxes and features, no depth (the
+    calibrated camera puts them on the ground)."""
+
+    frame: Frame
+    boxes: np.ndarray
+    features: np.ndarray
+
+
+@dataclass
+class VideoCamera:
+    """A real camera: what the simulator's sensor frames carry, computed from its own
+    frames.  ``camera`` is its calibration
+    (:class:`camera_agent.calibration.CalibratedCamera`); ``seconds`` adds up the time
+    spent detecting and describing people."""
+
+    source: FrameSource
+    detector: Detector
+    extractor: FeatureExtractor
+    camera: object
+    seconds: dict[str, float] = field(
+        default_factory=lambda: {"detector": 0.0, "features": 0.0})
+
+    def observations(self, limit: int | None = None) -> Iterator[Observation]:
+        for frame in self.source.frames(limit):
+            t0 = time.perf_counter()
+            boxes, _ = self.detector.detect(frame.image)
+            t1 = time.perf_counter()
+            features = self.extractor.features(frame.image, boxes)
+            self.seconds["detector"] += t1 - t0
+            self.seconds["features"] += time.perf_counter() - t1
+            yield Observation(frame, boxes, features)

@@ -301,9 +301,8 @@ def cmd_video(args: argparse.Namespace) -> int:
     from .video import metrics_table, open_video_run, run_video
     run = open_video_run(args)  # every file checked before the first frame
     label = f"video {Path(args.video).name}"
-    total = args.frames or run.source.frame_count
-    rec = run_video(run.source, run.detector, run.extractor, run.camera, run.tracker,
-                    run.truth, args.frames, run.writer,
+    total = args.frames or run.video.source.frame_count
+    rec = run_video(run.video, run.tracker, run.truth, args.frames, run.writer,
                     None if args.quiet or not total else Progress(label))
     if rec.interrupted:
         print(f"interrupted: the scores below cover the first {rec.frames} frames",

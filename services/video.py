@@ -19,10 +19,9 @@ import cv2
 import numpy as np
 
 from camera_agent.manager import CameraTracker
-from camera_agent.measurement import SensorNoise
-from camera_agent.tracks import TrackerConfig
-from camera_agent.video import (Detector, FeatureExtractor, FrameSource, HogDetector,
-                                HsvHistogram, OnnxDetector, OnnxReid, VideoError)
+from camera_agent.video import (VIDEO_NOISE, VIDEO_TRACKER, Detector, FrameSource,
+                                HogDetector, HsvHistogram, OnnxDetector, OnnxReid,
+                                VideoCamera, VideoError)
 
 from .evaluator import hypothesis_boxes
 from .export import FrameTracks
@@ -30,31 +29,6 @@ from .metrics import ImagePlaneAccumulator
 
 #: The IoU thresholds the image-plane scores are given at.
 IOU_THRESHOLDS = (0.5, 0.3)
-#: The tracker on a real camera: the simulator's defaults (:class:`TrackerConfig`) but
-#: for three of them, measured on PETS 2009 S2.L1 view 1 (the shared SSDLite at score
-#: 0.2, 2 x 1 tiles; IoU 0.5, MOTA / IDF1; the defaults score 66.5 / 60.5, these
-#: 74.1 / 68.3):
-#:
-#: * births after 3 associations, not 2 (72.7 / 65.9 with 2): a real detector's false
-#:   positives come back a frame or two on the same clutter, where the simulator's are
-#:   scattered;
-#: * no track reported after 2 frames without a detection, not 8 (70.6 / 67.4 with 8):
-#:   a real detector misses a person in a group for whole stretches, and the ground-
-#:   plane prediction drifts off them within a fraction of a second, so longer coasting
-#:   boxes were mostly false positives (1 and 3 frames scored within half a point);
-#: * deaths after 15 frames, 1.5 s at PETS's 10 fps, not 30 (IDF1 68.3 against 64.3,
-#:   MOTA alike): colour histograms tell people apart less well than the simulator's
-#:   re-identification features, so a tracker that comes back after a long absence
-#:   takes somebody else more often.  IDF1 moves by 3 points between neighbouring
-#:   settings (10 and 20 frames: 65.3, 65.1), so this is a measurement, not a sharp
-#:   optimum.
-#:
-#: The appearance gate (0.55 -> 0.7) changed nothing; the acceleration noise (1 -> 0.5
-#: or 2 m/s^2) lowered IDF1 by 5 to 11 points.
-VIDEO_TRACKER = TrackerConfig(confirm_hits=3, report_max_misses=2, max_misses=15)
-#: The box corners' pixel noise, a fraction of the box height, as in the simulator
-#: (0.03 gave 72.9 / 60.6, 0.1 gave 71.1 / 70.9: it trades MOTA for IDF1).
-VIDEO_NOISE = SensorNoise(box_noise_frac=0.05)
 
 
 @dataclass
@@ -111,10 +85,7 @@ class TrackVideoWriter:
 class VideoRun:
     """The parts of a run, every file among them opened and checked."""
 
-    source: FrameSource
-    detector: Detector
-    extractor: FeatureExtractor
-    camera: object  # a camera_agent.calibration.CalibratedCamera
+    video: VideoCamera
     tracker: CameraTracker
     truth: FrameTracks | None
     writer: TrackVideoWriter | None
@@ -146,24 +117,31 @@ def open_detector(spec: str, score_threshold: float | None, tiles: tuple[int, in
     return OnnxDetector(spec, tiles=tiles, **threshold)
 
 
-def open_video_run(args) -> VideoRun:
-    """`ommatidia video`'s parts from its arguments, in the order a user would fix
-    them: the video, the calibration, the models, the ground truth, the output."""
-    from .ground_truth import read_ground_truth
+def open_video_camera(args) -> VideoCamera:
+    """The real camera of `ommatidia video` / `ommatidia camera --video` arguments, in
+    the order a user would fix them: the video, the calibration, the models."""
     source = FrameSource(args.video, args.fps)
     camera = open_camera(args.calibration, source.width, source.height)
     detector = open_detector(args.detector, args.score_threshold, args.tiles)
     extractor = OnnxReid(args.reid) if args.reid else HsvHistogram()
+    return VideoCamera(source, detector, extractor, camera)
+
+
+def open_video_run(args) -> VideoRun:
+    """`ommatidia video`'s parts from its arguments: the camera, then the ground truth
+    and the output."""
+    from .ground_truth import read_ground_truth
+    video = open_video_camera(args)
     truth = read_ground_truth(args.gt) if args.gt else None
+    source = video.source
     writer = (TrackVideoWriter(args.output, source.fps, source.width, source.height)
               if args.output else None)
     tracker = CameraTracker(Path(source.spec).stem or "camera", VIDEO_TRACKER, VIDEO_NOISE,
-                            extractor.dim)
-    return VideoRun(source, detector, extractor, camera, tracker, truth, writer)
+                            video.extractor.dim)
+    return VideoRun(video, tracker, truth, writer)
 
 
-def run_video(source: FrameSource, detector: Detector, extractor: FeatureExtractor,
-              camera, tracker: CameraTracker, truth: FrameTracks | None = None,
+def run_video(video: VideoCamera, tracker: CameraTracker, truth: FrameTracks | None = None,
               frames: int | None = None, writer: TrackVideoWriter | None = None,
               progress: Callable[[int, int], None] | None = None) -> VideoRecord:
     """Track one camera's frames (at most ``frames``) and score the tracks' boxes
@@ -183,28 +161,25 @@ def run_video(source: FrameSource, detector: Detector, extractor: FeatureExtract
     ends the run and keeps what was scored."""
     scores = {t: ImagePlaneAccumulator(t) for t in IOU_THRESHOLDS} if truth is not None else {}
     empty = (np.zeros(0, dtype=np.int64), np.zeros((0, 4)))
+    source, camera = video.source, video.camera
     total = frames or source.frame_count or 0
-    seconds = dict.fromkeys(("detector", "features", "tracker", "scoring"), 0.0)
+    seconds = dict.fromkeys(("tracker", "scoring"), 0.0)
     done, interrupted = 0, False
     wall = time.perf_counter()
     try:
-        for frame in source.frames(frames):
+        for seen in video.observations(frames):
+            frame = seen.frame
             t0 = time.perf_counter()
-            boxes, _ = detector.detect(frame.image)
-            t1 = time.perf_counter()
-            features = extractor.features(frame.image, boxes)
-            t2 = time.perf_counter()
-            tracker.observe(frame.index, frame.time, camera, boxes, None, features)
+            tracker.observe(frame.index, frame.time, camera, seen.boxes, None, seen.features)
             tracker.fuse([])
             ids, hyp = hypothesis_boxes(camera, tracker.estimates(), np.inf)
-            t3 = time.perf_counter()
+            t1 = time.perf_counter()
             for accumulator in scores.values():
                 accumulator.add(*truth.get(frame.index, empty), ids, hyp)
             if writer is not None:
                 writer.write(frame.image, ids, hyp)
-            t4 = time.perf_counter()
-            for name, lap in zip(seconds, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
-                seconds[name] += lap
+            seconds["tracker"] += t1 - t0
+            seconds["scoring"] += time.perf_counter() - t1
             done += 1
             if progress:
                 progress(done, max(total, done))
@@ -215,7 +190,8 @@ def run_video(source: FrameSource, detector: Detector, extractor: FeatureExtract
             writer.close()
         source.close()
     elapsed = time.perf_counter() - wall
-    timing = {f"{name}_per_frame": 1e3 * s / max(done, 1) for name, s in seconds.items()}
+    timing = {f"{name}_per_frame": 1e3 * s / max(done, 1)
+              for name, s in {**video.seconds, **seconds}.items()}
     timing["total"] = 1e3 * elapsed
     return VideoRecord(source.spec, done, done / max(elapsed, 1e-9), timing,
                        {f"iou_{t}": acc.score().as_dict() for t, acc in scores.items()},
