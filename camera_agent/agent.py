@@ -41,12 +41,17 @@ from sim_bridge.site import Site, SiteError
 
 from .geometry import PinholeCamera
 from .manager import CameraTracker
+from .video import VIDEO_NOISE, VIDEO_TRACKER, Observation, VideoCamera
 
 
 class CameraAgent:
     def __init__(self, site: Site, camera_id: str, settings: MeshSettings,
                  deadline_ms: float = 100.0, realtime: bool = False, max_age_ms: float = 500.0,
-                 pose_max_age_s: float = 2.0, shared=None, on_estimates=None):
+                 pose_max_age_s: float = 2.0, shared=None, on_estimates=None,
+                 video: VideoCamera | None = None, frames: int | None = None):
+        """``video``: a real camera (its frames, detector and calibration) instead of the
+        simulator's sensor frames, for at most ``frames`` frames; it runs in real time
+        (nobody steps its frames) and does not classify."""
         static, drones = [c.id for c in site.cameras], [d.id for d in site.drones]
         if camera_id not in static + drones:
             known = ", ".join(static + drones)
@@ -63,8 +68,16 @@ class CameraAgent:
         self.pose_max_age = pose_max_age_s
         self.deadline = deadline_ms / 1e3
         self.realtime, self.max_age = realtime, max_age_ms / 1e3
-        self.tracker = CameraTracker(camera_id, site.tracker_config(), site.sensor_noise(),
-                                     site.sensor.appearance_dim)
+        self.video, self.video_frames = video, frames
+        if video is not None:
+            if shared is not None:
+                raise SiteError(f"{camera_id}: a video camera does not classify")
+            self.realtime = True
+            self.tracker = CameraTracker(camera_id, VIDEO_TRACKER, VIDEO_NOISE,
+                                         video.extractor.dim)
+        else:
+            self.tracker = CameraTracker(camera_id, site.tracker_config(),
+                                         site.sensor_noise(), site.sensor.appearance_dim)
         self._frames: queue.Queue[bytes] = queue.Queue()
         self._inbox: dict[int, dict[str, object]] = defaultdict(dict)
         self._latest: dict[str, tuple[float, object]] = {}
@@ -201,34 +214,51 @@ class CameraAgent:
                 del self._inbox[old]
             return inbox
 
-    def _cycle(self, data: bytes, pub_tracks, pub_estimates) -> None:
-        try:
-            s = decode_sensor(data)
-        except ProtocolError as err:
-            self.dropped += 1
-            say(f"{self.camera_id}: dropped a sensor frame: {err}")
-            return
-        start = time.perf_counter()
-        cam = PinholeCamera(s.focal, s.cx, s.cy, s.width, s.height, s.rotation, s.position)
-        self.tracker.observe(s.frame, s.time, cam, s.boxes, s.depth, s.features)
+    def _feed_video(self, stop: Stop) -> None:
+        """The video camera's observations into the frame queue, then the run's end."""
+        count = 0
+        for seen in self.video.observations(self.video_frames):
+            if stop:
+                break
+            self._frames.put(seen)
+            count += 1
+        self._end_frames = count
+
+    def _cycle(self, data: bytes | Observation, pub_tracks, pub_estimates) -> None:
+        if isinstance(data, Observation):
+            start = time.perf_counter()
+            frame = data.frame.index
+            self.tracker.observe(frame, data.frame.time, self.video.camera, data.boxes, None,
+                                 data.features)
+        else:
+            try:
+                s = decode_sensor(data)
+            except ProtocolError as err:
+                self.dropped += 1
+                say(f"{self.camera_id}: dropped a sensor frame: {err}")
+                return
+            start = time.perf_counter()
+            frame = s.frame
+            cam = PinholeCamera(s.focal, s.cx, s.cy, s.width, s.height, s.rotation, s.position)
+            self.tracker.observe(s.frame, s.time, cam, s.boxes, s.depth, s.features)
         pub_tracks.put(encode(self.tracker.outgoing()))
         computing = time.perf_counter() - start
         self._follow_graph()
-        inbox = self._neighbour_messages(s.frame)
+        inbox = self._neighbour_messages(frame)
         start = time.perf_counter()
         self.tracker.fuse(inbox)
         est = self.tracker.estimates()
         beliefs = np.zeros((len(est.ids), 0))
         if self.shared is not None:
-            self._pub_belief.put(self.shared.observe(s.frame, s.class_probs, s.class_observed,
+            self._pub_belief.put(self.shared.observe(frame, s.class_probs, s.class_observed,
                                                      self.tracker))
             if not self.realtime:
-                self._wait_for_beliefs(s.frame)
+                self._wait_for_beliefs(frame)
             beliefs = self.shared.beliefs(est.global_ids)[0]
         self.cycle_ms = 1e3 * (computing + time.perf_counter() - start)
-        self.frame = s.frame
+        self.frame = frame
         pub_estimates.put(encode_estimates(EstimatesMessage(
-            sender=self.camera_id, frame=s.frame, cycle_ms=self.cycle_ms, ids=est.ids,
+            sender=self.camera_id, frame=frame, cycle_ms=self.cycle_ms, ids=est.ids,
             global_ids=est.global_ids, x=est.x, P=est.P, measured=est.measured,
             beliefs=beliefs)))
         if self.on_estimates is not None:
@@ -264,9 +294,10 @@ class CameraAgent:
         self._session, self._track_subs = session, {}
         declared = []
         try:
+            if self.video is None:
+                declared.append(session.declare_subscriber(
+                    keys.sensor(site, me), lambda s: self._frames.put(s.payload.to_bytes())))
             declared += [
-                session.declare_subscriber(keys.sensor(site, me),
-                                           lambda s: self._frames.put(s.payload.to_bytes())),
                 session.declare_subscriber(keys.control(site), self._on_control),
                 *(session.declare_subscriber(keys.pose(site, d), self._on_pose)
                   for d in self.drones),
@@ -285,6 +316,8 @@ class CameraAgent:
             # Announced last: whoever waits for this agent may now send to it.
             declared.append(session.liveliness().declare_token(keys.agent(site, me)))
             say(f"{me}: up, neighbours {', '.join(self.neighbours) or 'none'}")
+            if self.video is not None:
+                threading.Thread(target=self._feed_video, args=(stop,), daemon=True).start()
             while not stop:
                 try:
                     data = self._frames.get(timeout=0.1)

@@ -169,12 +169,20 @@ def cmd_camera(args: argparse.Namespace) -> int:
     from camera_agent.agent import CameraAgent
     from drone_agent.sharing import SharedBeliefs
     site = _mesh_site(args)
+    video = None
+    if args.video:
+        from .video import open_video_camera
+        if not args.calibration or args.static_baseline:
+            raise SiteError("--video needs --calibration, and a video camera does not "
+                            "classify (no --static-baseline)")
+        video = open_video_camera(args)  # every file checked before joining the mesh
     # in the static baseline every camera classifies and shares with its ring neighbours
     shared = SharedBeliefs(args.id, site.classifier_params().classes,
                            site.neighbours_of(args.id), _freeze_at(args)) \
         if args.static_baseline and args.id in {c.id for c in site.cameras} else None
     agent = CameraAgent(site, args.id, _settings(args, site), args.deadline_ms,
-                        args.realtime, args.max_age_ms, shared=shared)
+                        args.realtime, args.max_age_ms, shared=shared, video=video,
+                        frames=args.frames)
     return agent.run()
 
 
@@ -400,6 +408,28 @@ def build_parser() -> argparse.ArgumentParser:
                        help="the paper's static baseline (SC): the site's cameras and its "
                             "baseline cameras in a ring, all classifying, no drones")
 
+    def video_camera_flags(p: argparse.ArgumentParser, required: bool) -> None:
+        """What a real camera needs: its calibration, detector and features."""
+        p.add_argument("--calibration", required=required, metavar="FILE",
+                       help="the camera's calibration, to put the detections on the ground "
+                            "plane: a Tsai XML file (PETS 2009's View_001.xml) or "
+                            "INTRINSIC,EXTRINSIC OpenCV files (metres)")
+        p.add_argument("--detector", default="hog", metavar="MODEL",
+                       help="person detector: an SSD ONNX model (as the shared "
+                            "ssdlite_mobilenet_v2_coco.onnx) or 'hog', OpenCV's HOG (default)")
+        p.add_argument("--score-threshold", type=float, default=None, metavar="S",
+                       help="least detection score kept (default: the detector's, "
+                            "0.2 for an ONNX model, 0.3 for HOG)")
+        p.add_argument("--tiles", type=_tiles, default=(2, 1), metavar="CxR",
+                       help="an ONNX detector runs on C x R overlapping tiles of the frame, "
+                            "where small people are better found (default 2x1)")
+        p.add_argument("--reid", metavar="MODEL", default=None,
+                       help="an ONNX re-identification model for the appearance features "
+                            "(default: HSV colour histograms)")
+        p.add_argument("--fps", type=float, default=None, metavar="F",
+                       help="frame rate of an image folder (default 10) or to override the "
+                            "video's")
+
     run = sub.add_parser("run", help="run the whole pipeline in one process and score it")
     run.add_argument("scene", nargs="?", default=DEFAULT_SCENE,
                      help=f"built-in scene name or site file (default {DEFAULT_SCENE})")
@@ -473,6 +503,13 @@ def build_parser() -> argparse.ArgumentParser:
                         help="fuse the latest neighbour data instead of waiting per frame")
     camera.add_argument("--max-age-ms", type=float, default=500.0,
                         help="real time: oldest neighbour data still fused")
+    camera.add_argument("--video", metavar="SOURCE",
+                        help="track a real camera's frames (video file, image folder, "
+                             "rtsp:// or http:// stream; with --calibration, in real time) "
+                             "instead of the simulator's sensor frames")
+    camera.add_argument("--frames", type=_positive, default=None, metavar="N",
+                        help="with --video: stop after N frames")
+    video_camera_flags(camera, required=False)
     baseline_flag(camera)
     freeze_flag(camera)
     mesh_flags(camera)
@@ -568,30 +605,12 @@ def build_parser() -> argparse.ArgumentParser:
     video = sub.add_parser("video", help="track people in a real camera's video (file, "
                            "image folder or RTSP/HTTP stream) and score it")
     video.add_argument("video", help="video file, folder of images, or rtsp:// / http:// URL")
-    video.add_argument("--calibration", required=True, metavar="FILE",
-                       help="the camera's calibration, to put the detections on the ground "
-                            "plane: a Tsai XML file (PETS 2009's View_001.xml) or "
-                            "INTRINSIC,EXTRINSIC OpenCV files (metres)")
-    video.add_argument("--detector", default="hog", metavar="MODEL",
-                       help="person detector: an SSD ONNX model (as the shared "
-                            "ssdlite_mobilenet_v2_coco.onnx) or 'hog', OpenCV's HOG (default)")
-    video.add_argument("--score-threshold", type=float, default=None, metavar="S",
-                       help="least detection score kept (default: the detector's, "
-                            "0.2 for an ONNX model, 0.3 for HOG)")
-    video.add_argument("--tiles", type=_tiles, default=(2, 1), metavar="CxR",
-                       help="an ONNX detector runs on C x R overlapping tiles of the frame, "
-                            "where small people are better found (default 2x1)")
-    video.add_argument("--reid", metavar="MODEL", default=None,
-                       help="an ONNX re-identification model for the appearance features "
-                            "(default: HSV colour histograms)")
+    video_camera_flags(video, required=True)
     video.add_argument("--gt", metavar="FILE",
                        help="ground truth to score against: CAVIAR/CVML XML (PETS 2009) "
                             "or MOTChallenge txt")
     video.add_argument("--frames", type=_positive, default=None, metavar="N",
                        help="process at most N frames")
-    video.add_argument("--fps", type=float, default=None, metavar="F",
-                       help="frame rate of an image folder (default 10) or to override the "
-                            "video's")
     video.add_argument("--json", metavar="PATH", help="write the metrics as JSON")
     video.add_argument("--output", metavar="MP4", help="write the frames with the tracks "
                        "drawn (box and id) as an MP4 video")

@@ -13,6 +13,7 @@ from services.export import TrackFileError, write_mot_boxes
 from services.ground_truth import read_cvml_boxes, read_ground_truth
 from services.metrics import iou_matrix
 from shared_data import data_root
+from test_mesh import router  # noqa: F401  (the fixture: a Zenoh router on loopback)
 
 DATA = data_root() or Path(__file__).resolve().parents[1].parent / "shared" / "data"
 PETS = DATA / "pets2009-s2l1"
@@ -353,3 +354,35 @@ def test_reid_model_with_a_fixed_batch_above_one_is_refused(monkeypatch):
     monkeypatch.setattr(video, "_onnx_session", lambda path, what: _StubReidSession([8, 3, 64, 32]))
     with pytest.raises(VideoError, match="stub.onnx: a re-identification model needs"):
         OnnxReid("stub.onnx")
+
+
+@needs(VIDEO, PETS_CAMERA, MODEL)
+def test_a_mesh_camera_tracks_its_own_video(router):
+    """`ommatidia camera --video`: a camera agent on a real Zenoh router that reads PETS
+    frames, detects and tracks them in real time, publishes its estimates on its key,
+    and ends with its video."""
+    from protocol import decode_estimates, keys
+    from services.mesh import MeshSettings, open_session
+    from test_mesh import ommatidia
+
+    received = []
+    session = open_session(MeshSettings(connect=(router,)))
+    try:
+        session.declare_subscriber(keys.estimates("street-sparse", "cam1"),
+                                   lambda s: received.append(
+                                       decode_estimates(s.payload.to_bytes())))
+        cam1 = ommatidia("camera", "street-sparse", "--id", "cam1", "--video", VIDEO,
+                         "--calibration", PETS_CAMERA, "--detector", MODEL, "--frames", "12",
+                         "--connect", router)
+        _, err = cam1.communicate(timeout=120)
+    finally:
+        session.close()
+    assert cam1.returncode == 0, err
+    assert [m.frame for m in received] == list(range(12))
+    assert len(received[-1].ids) >= 3  # PETS's first frames have 5 to 7 people in view
+
+
+def test_a_video_camera_needs_its_calibration(capsys):
+    from services.cli import main
+    assert main(["camera", "street-sparse", "--id", "cam1", "--video", "x.avi"]) == 2
+    assert "--video needs --calibration" in capsys.readouterr().err
