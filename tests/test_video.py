@@ -283,7 +283,7 @@ def _fails_naming(capsys, name: str, *args) -> str:
     return err
 
 
-@needs(PETS_CAMERA)
+@needs(PETS_CAMERA, MODEL)
 def test_video_cli_errors_name_the_file_before_any_frame(tmp_path, capsys, frames_768):
     out = tmp_path / "out.mp4"
     _fails_naming(capsys, "missing.avi: no such file", tmp_path / "missing.avi",
@@ -297,6 +297,8 @@ def test_video_cli_errors_name_the_file_before_any_frame(tmp_path, capsys, frame
     _fails_naming(capsys, "gt.xml: no such ground-truth file", frames_768, "--calibration",
                   PETS_CAMERA, "--detector", MODEL, "--gt", tmp_path / "gt.xml")
     assert not out.exists()  # nothing was processed
+    _fails_naming(capsys, f"{tmp_path}: OpenCV cannot write an MP4 video", frames_768,
+                  "--calibration", PETS_CAMERA, "--detector", MODEL, "--output", tmp_path)
     (tmp_path / "small").mkdir()
     cv2.imwrite(str(tmp_path / "small" / "0.png"), np.zeros((48, 64, 3), dtype=np.uint8))
     _fails_naming(capsys, "calibrated for 768x576 images, but the video's are 64x48",
