@@ -9,10 +9,12 @@ import time
 from pathlib import Path
 
 from camera_agent.calibration import CalibrationError
+from camera_agent.video import VideoError
 from drone_agent.beliefs import CLASSIFIED_THRESHOLD
 from drone_agent.viewpoints import DEFAULT_POLICY, POLICIES, PolicyError, ViewpointChooser
 from sim_bridge.site import SiteError, load_site
 
+from .export import TrackFileError
 from .mesh import MeshError
 from .pipeline import MODES, RunRecord, run_scene
 from .replay import ReplayError
@@ -172,12 +174,20 @@ def cmd_camera(args: argparse.Namespace) -> int:
     from camera_agent.agent import CameraAgent
     from drone_agent.sharing import SharedBeliefs
     site = _mesh_site(args)
+    video = None
+    if args.video:
+        from .video import open_video_camera
+        if not args.calibration or args.static_baseline:
+            raise SiteError("--video needs --calibration, and a video camera does not "
+                            "classify (no --static-baseline)")
+        video = open_video_camera(args)  # every file checked before joining the mesh
     # in the static baseline every camera classifies and shares with its ring neighbours
     shared = SharedBeliefs(args.id, site.classifier_params().classes,
                            site.neighbours_of(args.id), _freeze_at(args)) \
         if args.static_baseline and args.id in {c.id for c in site.cameras} else None
     agent = CameraAgent(site, args.id, _settings(args, site), args.deadline_ms,
-                        args.realtime, args.max_age_ms, shared=shared, faults=_faults(args))
+                        args.realtime, args.max_age_ms, shared=shared, video=video,
+                        frames=args.frames, faults=_faults(args))
     return agent.run()
 
 
@@ -328,6 +338,26 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_video(args: argparse.Namespace) -> int:
+    from .video import metrics_table, open_video_run, run_video
+    run = open_video_run(args)  # every file checked before the first frame
+    label = f"video {Path(args.video).name}"
+    total = args.frames or run.video.source.frame_count
+    rec = run_video(run.video, run.tracker, run.truth, args.frames, run.writer,
+                    None if args.quiet or not total else Progress(label))
+    if rec.interrupted:
+        print(f"interrupted: the scores below cover the first {rec.frames} frames",
+              file=sys.stderr)
+    print(metrics_table(rec))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(rec.summary(), indent=2))
+        print(f"metrics: {args.json}")
+    if args.output:
+        print(f"annotated video: {args.output}")
+    return 130 if rec.interrupted else 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from .report import SEQUENCES, main_report
     scenes = args.scenes.split(",") if args.scenes else SEQUENCES
@@ -411,6 +441,28 @@ def build_parser() -> argparse.ArgumentParser:
                        help="the paper's static baseline (SC): the site's cameras and its "
                             "baseline cameras in a ring, all classifying, no drones")
 
+    def video_camera_flags(p: argparse.ArgumentParser, required: bool) -> None:
+        """What a real camera needs: its calibration, detector and features."""
+        p.add_argument("--calibration", required=required, metavar="FILE",
+                       help="the camera's calibration, to put the detections on the ground "
+                            "plane: a Tsai XML file (PETS 2009's View_001.xml) or "
+                            "INTRINSIC,EXTRINSIC OpenCV files (metres)")
+        p.add_argument("--detector", default="hog", metavar="MODEL",
+                       help="person detector: an SSD ONNX model (as the shared "
+                            "ssdlite_mobilenet_v2_coco.onnx) or 'hog', OpenCV's HOG (default)")
+        p.add_argument("--score-threshold", type=float, default=None, metavar="S",
+                       help="least detection score kept (default: the detector's, "
+                            "0.2 for an ONNX model, 0.3 for HOG)")
+        p.add_argument("--tiles", type=_tiles, default=(2, 1), metavar="CxR",
+                       help="an ONNX detector runs on C x R overlapping tiles of the frame, "
+                            "where small people are better found (default 2x1)")
+        p.add_argument("--reid", metavar="MODEL", default=None,
+                       help="an ONNX re-identification model for the appearance features "
+                            "(default: HSV colour histograms)")
+        p.add_argument("--fps", type=float, default=None, metavar="F",
+                       help="frame rate of an image folder (default 10) or to override the "
+                            "video's")
+
     run = sub.add_parser("run", help="run the whole pipeline in one process and score it")
     run.add_argument("scene", nargs="?", default=DEFAULT_SCENE,
                      help=f"built-in scene name or site file (default {DEFAULT_SCENE})")
@@ -491,6 +543,13 @@ def build_parser() -> argparse.ArgumentParser:
                         help="fuse the latest neighbour data instead of waiting per frame")
     camera.add_argument("--max-age-ms", type=float, default=500.0,
                         help="real time: oldest neighbour data still fused")
+    camera.add_argument("--video", metavar="SOURCE",
+                        help="track a real camera's frames (video file, image folder, "
+                             "rtsp:// or http:// stream; with --calibration, in real time) "
+                             "instead of the simulator's sensor frames")
+    camera.add_argument("--frames", type=_positive, default=None, metavar="N",
+                        help="with --video: stop after N frames")
+    video_camera_flags(camera, required=False)
     baseline_flag(camera)
     freeze_flag(camera)
     fault_flags(camera)
@@ -619,6 +678,20 @@ def build_parser() -> argparse.ArgumentParser:
                     help="redo the cloning and ignore an existing PPO checkpoint")
     tp.set_defaults(func=cmd_train_policy)
 
+    video = sub.add_parser("video", help="track people in a real camera's video (file, "
+                           "image folder or RTSP/HTTP stream) and score it")
+    video.add_argument("video", help="video file, folder of images, or rtsp:// / http:// URL")
+    video_camera_flags(video, required=True)
+    video.add_argument("--gt", metavar="FILE",
+                       help="ground truth to score against: CAVIAR/CVML XML (PETS 2009) "
+                            "or MOTChallenge txt")
+    video.add_argument("--frames", type=_positive, default=None, metavar="N",
+                       help="process at most N frames")
+    video.add_argument("--json", metavar="PATH", help="write the metrics as JSON")
+    video.add_argument("--output", metavar="MP4", help="write the frames with the tracks "
+                       "drawn (box and id) as an MP4 video")
+    video.add_argument("--quiet", action="store_true", help="no progress bar")
+    video.set_defaults(func=cmd_video)
     rp = sub.add_parser("replay", help="track a calibrated multi-camera dataset (WILDTRACK, "
                         "MultiviewX) from its annotated boxes and score it")
     rp.add_argument("dataset", help="the dataset folder (annotations_positions/, calibrations/)")
@@ -679,6 +752,18 @@ def _integer_at_least(minimum: int):
     return parse
 
 
+def _tiles(text: str) -> tuple[int, int]:
+    """An argparse type: ``CxR``, columns and rows of detector tiles, each at least 1."""
+    try:
+        columns, rows = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected columns x rows such as 2x1, "
+                                         f"got {text!r}") from None
+    if columns < 1 or rows < 1:
+        raise argparse.ArgumentTypeError(f"expected at least one tile each way, got {text!r}")
+    return columns, rows
+
+
 _positive = _integer_at_least(1)
 _non_negative = _integer_at_least(0)
 
@@ -715,7 +800,9 @@ def main(argv: list[str] | None = None) -> int:
     except MeshError as err:
         print(f"ommatidia: {err}", file=sys.stderr)
         return 1
-    except (PolicyError, CalibrationError, ReplayError) as err:
+    except (PolicyError, CalibrationError, ReplayError, VideoError, TrackFileError) as err:
+        # VideoError, TrackFileError: a file of `ommatidia video` (video, model, ground
+        # truth, output) that cannot be used
         print(f"ommatidia: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
