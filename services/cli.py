@@ -88,16 +88,21 @@ def write_outputs(rec: RunRecord, out: Path) -> None:
     write_ground_csv(out / "ground_truth.csv", rec.truth_rows)
 
 
-def emit(rec: RunRecord, args: argparse.Namespace, label: str) -> int:
-    """Print the table and write --json / --out / --plot; 130 if the run was cut short."""
+def show_and_save(rec, table: str, json_path: str | None) -> None:
+    """Say whether the run was cut short, print its table, write its JSON summary."""
     if rec.interrupted:
         print(f"interrupted: the scores below cover the first {rec.frames} frames",
               file=sys.stderr)
-    print(metrics_table(rec))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(rec.summary(), indent=2))
-        print(f"metrics: {args.json}")
+    print(table)
+    if json_path:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(json.dumps(rec.summary(), indent=2))
+        print(f"metrics: {json_path}")
+
+
+def emit(rec: RunRecord, args: argparse.Namespace, label: str) -> int:
+    """Print the table and write --json / --out / --plot; 130 if the run was cut short."""
+    show_and_save(rec, metrics_table(rec), args.json)
     if args.out:
         write_outputs(rec, Path(args.out))
         print(f"tracks and ground truth: {args.out}/")
@@ -345,14 +350,7 @@ def cmd_video(args: argparse.Namespace) -> int:
     total = args.frames or run.video.source.frame_count
     rec = run_video(run.video, run.tracker, run.truth, args.frames, run.writer,
                     None if args.quiet or not total else Progress(label))
-    if rec.interrupted:
-        print(f"interrupted: the scores below cover the first {rec.frames} frames",
-              file=sys.stderr)
-    print(metrics_table(rec))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(rec.summary(), indent=2))
-        print(f"metrics: {args.json}")
+    show_and_save(rec, metrics_table(rec), args.json)
     if args.output:
         print(f"annotated video: {args.output}")
     return 130 if rec.interrupted else 0
