@@ -95,15 +95,29 @@ def test_cli_bad_site_file_is_a_clear_error(tmp_path):
 
 
 def test_ctrl_c_keeps_and_scores_what_was_collected(tmp_path):
+    import re
     import signal
+    import threading
     import time
     proc = subprocess.Popen([sys.executable, "-m", "services.cli", "run", "street-crowd",
                              "--json", str(tmp_path / "m.json"), "--plot", "none"],
                             cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
-    time.sleep(5.0)
+    # Ctrl-C once the sequence is running (its progress bar is out): how long the start
+    # takes depends on the machine's load, so no fixed sleep
+    said: list[str] = []
+    reader = threading.Thread(target=lambda: said.extend(iter(lambda: proc.stderr.read(32), "")),
+                              daemon=True)
+    reader.start()
+    give_up = time.monotonic() + 120
+    while (not re.search(r" [1-9]\d*/500 frames", "".join(said))
+           and proc.poll() is None and time.monotonic() < give_up):
+        time.sleep(0.05)
+    time.sleep(1.0)  # a few frames more
     proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=120)
+    proc.wait(120)
+    reader.join(10)
+    err = "".join(said)
     assert proc.returncode == 130, err
     assert "interrupted" in err and "Traceback" not in err
     data = json.loads((tmp_path / "m.json").read_text())
