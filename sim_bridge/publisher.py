@@ -129,17 +129,18 @@ def _drone_cameras(site: Site, autopilots: AutopilotFleet | None) -> dict:
             for d, st in autopilots.states().items()}
 
 
-def _wait_for_the_mesh(changed: threading.Condition, alive: set[str], wanted: set[str],
+def _wait_for_the_mesh(changed: threading.Condition, gone: set[str], wanted: set[str],
                        stop: Stop, timeout: float, what: str) -> None:
-    """Hold ``what`` while none of ``wanted`` is alive: with the router down every token
-    vanishes, and frames published then would reach nobody; once the router is back and
-    the agents have rejoined, the sequence goes on (after ``timeout``, regardless)."""
+    """Hold ``what`` while every one of ``wanted`` is gone: with the router down every
+    token vanishes, and frames published then would reach nobody; once the router is
+    back and the agents have rejoined, the sequence goes on (after ``timeout``,
+    regardless)."""
     with changed:
-        if alive & wanted or stop:
+        if not wanted <= gone or stop:
             return
         say(f"sim: {what}: none of {', '.join(sorted(wanted))} alive (router down?); "
             "waiting for the mesh")
-        changed.wait_for(lambda: bool(alive & wanted) or bool(stop), timeout=timeout)
+        changed.wait_for(lambda: not wanted <= gone or bool(stop), timeout=timeout)
 
 
 def _serve(site, world, name, cams, settings, wait_agents_s, step_timeout_s, realtime, stop,
@@ -149,16 +150,29 @@ def _serve(site, world, name, cams, settings, wait_agents_s, step_timeout_s, rea
     latencies: list[float] = []  # publish -> last camera's fused report, per frame
     changed = threading.Condition()
     drone_ids = {d.id for d in site.drones}
-    # Agents alive now (liveliness): the pacing waits for the live cameras and drones
-    # only, so a dead agent costs the others nothing, and one that comes back is waited
-    # for again.
+    # Liveliness: the pacing waits for every camera but those whose token went away
+    # (``gone``: a dead agent costs the others nothing; one that comes back is waited for
+    # again), and for the drones whose token is there (``alive``: one still taking off
+    # holds nobody back).  Cameras are counted out, not in, so that a token the
+    # subscriber's history has not delivered yet never drops a live camera from the
+    # pacing of a frame-synchronous run.
     alive: set[str] = set()
+    gone: set[str] = set()
 
     def on_liveliness(sample) -> None:
         with changed:
             agent = keys.last_chunk(sample.key_expr)
-            (alive.add if sample.kind == zenoh.SampleKind.PUT else alive.discard)(agent)
+            if sample.kind == zenoh.SampleKind.PUT:
+                alive.add(agent)
+                gone.discard(agent)
+            else:
+                alive.discard(agent)
+                gone.add(agent)
             changed.notify_all()
+
+    def live() -> set[str]:
+        """Who this frame waits for (call holding ``changed``)."""
+        return (set(cams) - gone) | (drone_ids & alive - gone)
 
     def on_estimates(sample) -> None:
         try:
@@ -189,12 +203,12 @@ def _serve(site, world, name, cams, settings, wait_agents_s, step_timeout_s, rea
         for k in range(world.frames):
             if stop:
                 break
-            _wait_for_the_mesh(changed, alive, set(cams), stop, wait_agents_s, f"frame {k}")
+            _wait_for_the_mesh(changed, gone, set(cams), stop, wait_agents_s, f"frame {k}")
             started = time.monotonic()
             truth, sensed = world.step(_drone_cameras(site, autopilots))
             frames_out = {c: encode_sensor(sensor_message(f)) for c, f in sensed.items()}
             with changed:
-                waiting_for = (set(cams) | drone_ids) & alive
+                waiting_for = live()
             published = time.monotonic()
             pub_truth.put(encode_truth(truth_message(truth)))
             for c, data in frames_out.items():
@@ -204,9 +218,9 @@ def _serve(site, world, name, cams, settings, wait_agents_s, step_timeout_s, rea
                 continue
             with changed:
                 # an agent that dies meanwhile is waited for no longer
-                changed.wait_for(lambda: reported.get(k, set()) >= waiting_for & alive
+                changed.wait_for(lambda: reported.get(k, set()) >= waiting_for & live()
                                  or bool(stop), timeout=step_timeout_s)
-                late = (waiting_for & alive) - reported.pop(k, set())
+                late = (waiting_for & live()) - reported.pop(k, set())
             if not late:
                 latencies.append(time.monotonic() - published)
             if late:
@@ -216,7 +230,7 @@ def _serve(site, world, name, cams, settings, wait_agents_s, step_timeout_s, rea
                 # The vehicles fly in real time: frames may not outrun them, or the drones
                 # would crawl through the sequence.
                 time.sleep(max(0.0, period - (time.monotonic() - started)))
-        _wait_for_the_mesh(changed, alive, {EVALUATOR_ID}, stop, wait_agents_s, "the end")
+        _wait_for_the_mesh(changed, gone, {EVALUATOR_ID}, stop, wait_agents_s, "the end")
         pub_control.put(encode_control(ControlMessage(event="end", frames=world.frames,
                                                       seed=seed)))
         time.sleep(0.2)  # let the end message leave before the session closes
