@@ -1,6 +1,7 @@
 """Where the project's outside data lives (``../shared/data`` beside the checkout, as
 the team's machines have it; ``OMMATIDIA_DATA`` overrides), and skips for tests whose
-data is not on this machine."""
+data is not on this machine (a clone in a temporary folder: point ``OMMATIDIA_DATA`` at
+the data to run them there)."""
 
 import os
 from pathlib import Path
@@ -9,15 +10,15 @@ import pytest
 
 
 def data_root() -> Path | None:
-    """The shared data folder, or None where this machine has none."""
+    """The shared data folder, or None where this machine has none: ``OMMATIDIA_DATA``,
+    else ``shared/data`` beside the checkout or beside any folder above it (a worktree or
+    a clone one level further down still finds it)."""
     if "OMMATIDIA_DATA" in os.environ:
-        candidates = [Path(os.environ["OMMATIDIA_DATA"])]
-    else:
-        # beside the checkout; a clone in a temporary folder (the pre-stop CI check) has
-        # no ../shared, hence the team's fixed place
-        candidates = [Path(__file__).resolve().parents[2] / "shared" / "data",
-                      Path("/work/shared/data")]
-    return next((root for root in candidates if root.is_dir()), None)
+        root = Path(os.environ["OMMATIDIA_DATA"])
+        return root if root.is_dir() else None
+    checkout = Path(__file__).resolve().parents[1]
+    return next((above / "shared" / "data" for above in checkout.parents
+                 if (above / "shared" / "data").is_dir()), None)
 
 
 def shared(relative: str) -> Path:
