@@ -9,6 +9,12 @@
 # The evaluator prints the metrics and writes /data/metrics.json (plus MOTChallenge
 # boxes and ground-plane CSVs) into the `results` volume; cameras, sim and evaluator
 # exit when the sequence ends, the router keeps running until `docker compose down`.
+#
+# The mesh runs over mutual TLS with access control: the one-shot `certs` service makes
+# the site CA and a certificate per agent in the `certs` volume (the CA is kept across
+# runs), the router takes only clients with one of them and lets each publish only on
+# its own keys and hear only its possible neighbours.  On one host the agents share the
+# volume; on real devices give each device ca.pem and its own <id>.pem / <id>.key only.
 
 name: ommatidia
 
@@ -21,14 +27,29 @@ x-agent: &agent
       # e.g. TORCH_INDEX=https://download.pytorch.org/whl/cpu for a CPU-only image
       TORCH_INDEX: ${TORCH_INDEX:-}
   environment:
-    OMMATIDIA_CONNECT: tcp/router:7447
+    OMMATIDIA_CONNECT: tls/router:7447
     OMMATIDIA_MODE: client
+    OMMATIDIA_TLS: /certs
+  volumes:
+    - certs:/certs:ro
   depends_on:
     router:
       condition: service_healthy
   restart: "no"
 
 services:
+  certs:
+    image: ommatidia:latest
+    build:
+      context: ..
+      dockerfile: deploy/Dockerfile
+      args:
+        TORCH_INDEX: ${TORCH_INDEX:-}
+    command: ["certs", "street-busy", "--out", "/certs"]
+    volumes:
+      - certs:/certs
+    restart: "no"
+
   router:
     image: ommatidia:latest
     build:
@@ -36,9 +57,14 @@ services:
       dockerfile: deploy/Dockerfile
       args:
         TORCH_INDEX: ${TORCH_INDEX:-}
-    command: ["router", "--listen", "tcp/0.0.0.0:7447", "--config", "/etc/ommatidia/router.json"]
+    command: ["router", "--listen", "tls/0.0.0.0:7447", "--config", "/etc/ommatidia/router.json",
+              "--tls", "/certs", "--site", "street-busy"]
     volumes:
       - ./zenoh/router.json:/etc/ommatidia/router.json:ro
+      - certs:/certs:ro
+    depends_on:
+      certs:
+        condition: service_completed_successfully
     ports:
       # lets devices outside this host (e.g. systemd cameras) join; drop it to keep the
       # mesh inside the compose network
@@ -56,6 +82,7 @@ services:
     command: ["evaluate", "street-busy", "--json", "/data/metrics.json", "--out", "/data"]
     volumes:
       - results:/data
+      - certs:/certs:ro
 
   cam1:
     <<: *agent
@@ -91,3 +118,4 @@ services:
 
 volumes:
   results:
+  certs:

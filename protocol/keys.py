@@ -80,6 +80,10 @@ def all_estimates(site: str) -> str:
     return _key(site, "estimates", "*")
 
 
+def all_sensors(site: str) -> str:
+    return _key(site, "sensor", "*")
+
+
 def all_tracks(site: str) -> str:
     return _key(site, "tracks", "*")
 

@@ -14,6 +14,7 @@ from drone_agent.beliefs import CLASSIFIED_THRESHOLD
 from drone_agent.viewpoints import DEFAULT_POLICY, POLICIES, PolicyError, ViewpointChooser
 from sim_bridge.site import SiteError, load_site
 
+from .certs import CertError
 from .export import TrackFileError
 from .mesh import MeshError
 from .pipeline import MODES, RunRecord, run_scene
@@ -138,15 +139,28 @@ def cmd_run(args: argparse.Namespace) -> int:
     return emit(rec, args, label)
 
 
-def _settings(args: argparse.Namespace, site=None):
+def _settings(args: argparse.Namespace, identity: str, site=None):
+    """Where and as whom (``identity``: its certificate under ``--tls``) to join."""
     from .mesh import resolve_settings
     return resolve_settings(getattr(args, "connect", None), getattr(args, "mesh_mode", None),
-                            getattr(args, "listen", None), site)
+                            getattr(args, "listen", None), site, getattr(args, "tls", None),
+                            identity)
 
 
 def cmd_router(args: argparse.Namespace) -> int:
     from .mesh import run_router
-    return run_router(args.listen, args.config)
+    return run_router(args.listen, args.config, args.tls,
+                      load_site(args.site) if args.site else None)
+
+
+def cmd_certs(args: argparse.Namespace) -> int:
+    from .certs import DEFAULT_ROUTER_NAMES, make_certificates
+    site = load_site(args.scene)
+    made = make_certificates(site, args.out, args.days,
+                             tuple(args.router_name or DEFAULT_ROUTER_NAMES),
+                             keep_ca_key=not args.no_ca_key)
+    print(f"{args.out}: ca.pem and a certificate and key for {', '.join(made)}")
+    return 0
 
 
 def _mesh_site(args: argparse.Namespace):
@@ -165,7 +179,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     site = _mesh_site(args)
     mavlink = None if args.no_drones or not site.drones else MavlinkSettings(
         args.autopilot, args.mavlink_base_port, args.mavlink_host)
-    return run_sim(site, args.seed, args.frames, _settings(args, site), args.wait_agents,
+    return run_sim(site, args.seed, args.frames, _settings(args, "sim", site), args.wait_agents,
                    args.step_timeout, args.realtime, mavlink=mavlink,
                    await_agents=tuple(a for a in (args.wait_for or "").split(",") if a))
 
@@ -190,7 +204,7 @@ def cmd_camera(args: argparse.Namespace) -> int:
     shared = SharedBeliefs(args.id, site.classifier_params().classes,
                            site.neighbours_of(args.id), _freeze_at(args)) \
         if args.static_baseline and args.id in {c.id for c in site.cameras} else None
-    agent = CameraAgent(site, args.id, _settings(args, site), args.deadline_ms,
+    agent = CameraAgent(site, args.id, _settings(args, args.id, site), args.deadline_ms,
                         args.realtime, args.max_age_ms, shared=shared, video=video,
                         frames=args.frames, faults=_faults(args))
     return agent.run()
@@ -206,7 +220,7 @@ def cmd_drone(args: argparse.Namespace) -> int:
         viewpoint = parse_viewpoint(args.goto) if args.goto else None
     except ValueError as err:
         raise SiteError(str(err)) from None
-    settings = None if viewpoint is not None else _settings(args, site)
+    settings = None if viewpoint is not None else _settings(args, args.id, site)
     try:
         return run_drone(site, args.id, args.mavlink, settings, viewpoint, args.on_exit,
                          viewpoints=args.viewpoints, policy=args.policy, weights=args.weights,
@@ -220,7 +234,7 @@ def cmd_drone(args: argparse.Namespace) -> int:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from .evaluate import MeshEvaluator
     site = _mesh_site(args)
-    evaluator = MeshEvaluator(site, _settings(args, site),
+    evaluator = MeshEvaluator(site, _settings(args, "evaluator", site),
                               None if args.quiet else Progress(f"{site.name} mesh"),
                               "static" if args.static_baseline else args.policy)
     rec = evaluator.run(idle_timeout_s=args.idle_timeout)
@@ -231,7 +245,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     from .recording import LogHeader, record
     site = _mesh_site(args)
     header = LogHeader(site.name, args.scene, args.policy, args.static_baseline)
-    rec = record(site, header, _settings(args, site), args.out)
+    rec = record(site, header, _settings(args, "recorder", site), args.out)
     print(f"log: {args.out}")
     return emit(rec, args, f"{site.name} recorded")
 
@@ -244,7 +258,7 @@ def cmd_replay_log(args: argparse.Namespace) -> int:
 
 def cmd_status(args: argparse.Namespace) -> int:
     from .status import print_status
-    return print_status(_settings(args), args.site, args.timeout)
+    return print_status(_settings(args, "status"), args.site, args.timeout)
 
 
 def cmd_up(args: argparse.Namespace) -> int:
@@ -263,7 +277,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                             args.static_baseline)
     return up(site, args.scene, args.seed, args.frames, args.json, args.out,
               args.deadline_ms, args.port, args.drones, perception, _faults(args),
-              args.record, args.restart)
+              args.record, args.restart, args.tls)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -497,11 +511,32 @@ def build_parser() -> argparse.ArgumentParser:
                        help="client of a router or peer (env OMMATIDIA_MODE)")
         p.add_argument("--listen", metavar="ENDPOINTS",
                        help="endpoints a peer listens on (env OMMATIDIA_LISTEN)")
+        p.add_argument("--tls", metavar="DIR",
+                       help="join over mutual TLS with the certificates in DIR (`ommatidia "
+                            "certs`; env OMMATIDIA_TLS)")
 
     router = sub.add_parser("router", help="a Zenoh router for the mesh")
     router.add_argument("--listen", default="tcp/127.0.0.1:7447")
     router.add_argument("--config", metavar="FILE", help="router configuration (JSON)")
+    router.add_argument("--tls", metavar="DIR",
+                        help="take only clients with a certificate of the site CA in DIR "
+                             "(listen on tls/...), and enforce --site's access control")
+    router.add_argument("--site", metavar="SCENE",
+                        help="with --tls: each agent publishes only on its own keys and "
+                             "receives only its possible neighbours'")
     router.set_defaults(func=cmd_router)
+
+    certs = sub.add_parser("certs", help="a site CA and a certificate per agent (mutual TLS)")
+    certs.add_argument("scene")
+    certs.add_argument("--out", required=True, metavar="DIR")
+    certs.add_argument("--days", type=_positive, default=365,
+                       help="agent certificates' validity (the CA's: ten times that)")
+    certs.add_argument("--router-name", action="append", metavar="HOST",
+                       help="a host name or address clients reach the router by (repeat; "
+                            "default localhost, 127.0.0.1 and router)")
+    certs.add_argument("--no-ca-key", action="store_true",
+                       help="delete ca.key after signing (no more certificates from it)")
+    certs.set_defaults(func=cmd_certs)
 
     sim = sub.add_parser("sim", help="the simulator as a process on the mesh")
     sim.add_argument("scene")
@@ -637,6 +672,9 @@ def build_parser() -> argparse.ArgumentParser:
     upp.add_argument("--restart", action="store_true",
                      help="start a dead agent or router again (at most 5 times each) "
                           "instead of stopping everything")
+    upp.add_argument("--tls", nargs="?", const="", metavar="DIR",
+                     help="run the mesh over mutual TLS with access control, with the "
+                          "certificates in DIR (default: new ones in a temporary folder)")
     upp.set_defaults(func=cmd_up)
 
     bench = sub.add_parser("bench", help="per-module times next to the paper's, message sizes")
@@ -796,6 +834,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ommatidia: {err}", file=sys.stderr)
         return 2
     except MeshError as err:
+        print(f"ommatidia: {err}", file=sys.stderr)
+        return 1
+    except CertError as err:
         print(f"ommatidia: {err}", file=sys.stderr)
         return 1
     except (PolicyError, CalibrationError, ReplayError, VideoError, TrackFileError) as err:

@@ -5,6 +5,12 @@ environment (``OMMATIDIA_CONNECT``, ``OMMATIDIA_LISTEN`` — comma-separated end
 and ``OMMATIDIA_MODE``), the site file's ``[mesh]`` table, and the default (a client of
 a router on ``tcp/127.0.0.1:7447``).  Scouting is always off: the defaults would listen
 on every interface and multicast, which a camera network on a shared LAN must not do.
+
+With a certificate folder (``--tls DIR``, ``OMMATIDIA_TLS``, the site's ``mesh.tls``;
+made by `ommatidia certs`) a process joins over mutual TLS as the identity its role
+gives it (its agent id, or ``sim``, ``evaluator``, ...), and only as a client: the
+router's access control (:mod:`services.access`) is what keeps each agent to its own
+keys, and peers talking to each other directly would go round it.
 """
 
 from __future__ import annotations
@@ -31,6 +37,27 @@ class MeshSettings:
     mode: str = "client"
     connect: tuple[str, ...] = (DEFAULT_ENDPOINT,)
     listen: tuple[str, ...] = ()
+    #: folder of the site's certificates: join over mutual TLS as ``identity``
+    tls: str | None = None
+    identity: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.tls is None:
+            return
+        if self.mode != "client":
+            raise MeshError("--tls: join as a client of the router (peers would bypass its "
+                            "access control)")
+        plain = [e for e in self.connect if not e.startswith("tls/")]
+        if plain or not self.connect:
+            raise MeshError(f"--tls: connect to tls/ endpoints, got "
+                            f"{', '.join(plain) or 'none'}")
+        if self.identity is None:
+            raise MeshError("--tls: this process has no identity to join as")
+        from .certs import CertError, check_folder
+        try:
+            check_folder(self.tls, self.identity)
+        except CertError as err:
+            raise MeshError(str(err)) from None
 
     def zenoh_config(self) -> dict:
         """The JSON5 configuration of a session with these settings."""
@@ -42,7 +69,21 @@ class MeshSettings:
                                      "gossip": {"enabled": False}}}
         if self.listen:
             config["listen"] = {"endpoints": list(self.listen)}
+        if self.tls is not None:
+            config["transport"] = tls_transport(self.tls, self.identity, listen=False)
         return config
+
+
+def tls_transport(folder: str, identity: str, listen: bool) -> dict:
+    """Zenoh's ``transport`` section for mutual TLS as ``identity``: its certificate
+    and key, and the site CA that the other side's certificate must be signed by."""
+    from .certs import ca_certificate, files_of
+    files = files_of(folder, identity)
+    side = "listen" if listen else "connect"
+    return {"link": {"tls": {"root_ca_certificate": str(ca_certificate(folder)),
+                             "enable_mtls": True,
+                             f"{side}_certificate": str(files.certificate),
+                             f"{side}_private_key": str(files.private_key)}}}
 
 
 @dataclass(frozen=True)
@@ -133,7 +174,8 @@ def _endpoints(text: str | None) -> tuple[str, ...] | None:
 
 
 def resolve_settings(connect: str | None = None, mode: str | None = None,
-                     listen: str | None = None, site=None) -> MeshSettings:
+                     listen: str | None = None, site=None, tls: str | None = None,
+                     identity: str | None = None) -> MeshSettings:
     """Flags, then environment, then the site's ``[mesh]`` table, then the default."""
     spec = getattr(site, "mesh", None)
     chosen_mode = (mode or os.environ.get("OMMATIDIA_MODE")
@@ -145,7 +187,9 @@ def resolve_settings(connect: str | None = None, mode: str | None = None,
                       or ((DEFAULT_ENDPOINT,) if chosen_mode == "client" else ()))
     chosen_listen = (_endpoints(listen) or _endpoints(os.environ.get("OMMATIDIA_LISTEN"))
                      or (tuple(spec.listen) if spec and spec.listen else None) or ())
-    return MeshSettings(chosen_mode, chosen_connect, chosen_listen)
+    chosen_tls = (tls or os.environ.get("OMMATIDIA_TLS") or (spec.tls if spec else None)
+                  or None)
+    return MeshSettings(chosen_mode, chosen_connect, chosen_listen, chosen_tls, identity)
 
 
 def open_session(settings: MeshSettings):
@@ -160,9 +204,11 @@ def open_session(settings: MeshSettings):
                         f"listen {', '.join(settings.listen) or '-'}): {err}") from None
 
 
-def router_config(listen: str, config_file: str | None = None) -> dict:
+def router_config(listen: str, config_file: str | None = None, tls: str | None = None,
+                  site=None) -> dict:
     """The router's configuration: ``config_file`` (JSON5 as JSON) if given, with the
-    listen endpoint from the flag; scouting off."""
+    listen endpoint from the flag; scouting off.  With ``tls`` (a certificate folder)
+    it takes only mutual-TLS clients and enforces ``site``'s access control."""
     config: dict = {}
     if config_file:
         path = Path(config_file)
@@ -176,6 +222,20 @@ def router_config(listen: str, config_file: str | None = None) -> dict:
     config["listen"] = {"endpoints": [listen]}
     config.setdefault("scouting", {"multicast": {"enabled": False},
                                    "gossip": {"enabled": False}})
+    if tls is not None:
+        from .access import access_control
+        from .certs import ROUTER_ID, CertError, check_folder
+        if not listen.startswith("tls/"):
+            raise MeshError(f"--tls: listen on a tls/ endpoint, got {listen}")
+        if site is None:
+            raise MeshError("--tls needs --site: the access control comes from the site's "
+                            "cameras, drones and graph")
+        try:
+            check_folder(tls, ROUTER_ID)
+        except CertError as err:
+            raise MeshError(str(err)) from None
+        config["transport"] = tls_transport(tls, ROUTER_ID, listen=True)
+        config["access_control"] = access_control(site)
     return config
 
 
@@ -195,16 +255,18 @@ class Stop:
         return self.event.wait(seconds)
 
 
-def run_router(listen: str, config_file: str | None = None) -> int:
+def run_router(listen: str, config_file: str | None = None, tls: str | None = None,
+               site=None) -> int:
     """`ommatidia router`: serve until SIGTERM / Ctrl-C."""
     import zenoh
     stop = Stop()
-    config = router_config(listen, config_file)
+    config = router_config(listen, config_file, tls, site)
     try:
         session = zenoh.open(zenoh.Config.from_json5(json.dumps(config)))
     except Exception as err:
         raise MeshError(f"cannot start a router listening on {listen}: {err}") from None
-    print(f"router listening on {listen}", flush=True)
+    print(f"router listening on {listen}"
+          + (f", mutual TLS, access control of {site.name}" if tls else ""), flush=True)
     try:
         while not stop.wait(0.5):
             pass

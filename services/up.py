@@ -12,13 +12,16 @@ baseline every camera of it classifies.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 from drone_agent.viewpoints import DEFAULT_POLICY
 from sim_bridge.site import Site
@@ -115,13 +118,20 @@ def stop_all(children: list[Child], grace: float = 5.0) -> None:
 
 class LocalMesh:
     """A router on a loopback port and the `ommatidia` processes started against it;
-    used by `up` and by the mesh benchmark."""
+    used by `up` and by the mesh benchmark.  With ``tls`` (a certificate folder) and
+    ``scene`` the router takes only mutual-TLS clients and enforces the scene's access
+    control, and every process joins with its own certificate."""
 
-    def __init__(self, port: int | None = None):
+    def __init__(self, port: int | None = None, tls: str | None = None,
+                 scene: str | None = None):
         self.port = port or free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.tls, self.scene = tls, scene
+        self.endpoint = f"{'tls' if tls else 'tcp'}/127.0.0.1:{self.port}"
         self.env = {**os.environ, "OMMATIDIA_CONNECT": self.endpoint,
                     "OMMATIDIA_MODE": "client", "PYTHONUNBUFFERED": "1"}
+        self.env.pop("OMMATIDIA_TLS", None)
+        if tls:
+            self.env["OMMATIDIA_TLS"] = tls
         self.children: list[Child] = []
 
     def start(self, name: str, *args: str, stdout=subprocess.DEVNULL,
@@ -141,7 +151,8 @@ class LocalMesh:
 
     def start_router(self) -> Child | None:
         """The router, once it accepts connections (None if it never does)."""
-        router = self.start("router", "router", "--listen", self.endpoint)
+        secure = ["--tls", self.tls, "--site", self.scene] if self.tls else []
+        router = self.start("router", "router", "--listen", self.endpoint, *secure)
         return router if wait_for_port(self.port, router.proc, STARTUP_S) else None
 
     def stop(self) -> None:
@@ -152,9 +163,37 @@ def up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | N
        out_dir: str | None, deadline_ms: float, port: int | None = None,
        drones: int = 0, perception: Perception = Perception(),
        faults: LinkFaults = LinkFaults(), record: str | None = None,
-       restart: bool = False) -> int:
-    """Run everything; the evaluator's exit code, or the first failing child's."""
-    mesh = LocalMesh(port)
+       restart: bool = False, tls: str | None = None) -> int:
+    """Run everything; the evaluator's exit code, or the first failing child's.  With
+    ``tls`` (a folder; "" for a temporary one) over mutual TLS and access control, with
+    new certificates where the folder has none."""
+    with certificates(site, tls) as folder:
+        return _up(site, scene, seed, frames, json_path, out_dir, deadline_ms,
+                   LocalMesh(port, folder, scene), drones, perception, faults, record, restart)
+
+
+@contextlib.contextmanager
+def certificates(site: Site, tls: str | None):
+    """The certificate folder to run with: None (plain TCP), a temporary folder of new
+    certificates (``tls == ""``, removed afterwards), or ``tls`` itself, filled if it
+    has no CA yet."""
+    from .certs import ca_certificate, make_certificates
+    if tls is None:
+        yield None
+    elif tls == "":
+        with tempfile.TemporaryDirectory(prefix="ommatidia-certs-") as folder:
+            make_certificates(site, folder, days=1)
+            yield folder
+    else:
+        if not ca_certificate(tls).is_file():
+            make_certificates(site, tls)
+        yield str(Path(tls).resolve())
+
+
+def _up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | None,
+        out_dir: str | None, deadline_ms: float, mesh: LocalMesh, drones: int,
+        perception: Perception, faults: LinkFaults, record: str | None,
+        restart: bool) -> int:
     interrupted = False
     try:
         router = mesh.start_router()
@@ -192,7 +231,8 @@ def up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | N
         else:
             sim_args += ["--no-drones"]
         mesh.start("sim", *sim_args)
-        say(f"up: router on {mesh.endpoint}, {len(site.cameras)} camera agents, "
+        say(f"up: router on {mesh.endpoint}{' (mutual TLS)' if mesh.tls else ''}, "
+            f"{len(site.cameras)} camera agents, "
             f"{drones} drone agents, sim, evaluator")
         # what --restart brings back: the router and the agents, whose state the others
         # hold too (a camera recovers its people from its neighbours' trackers, sec. 4.3);

@@ -219,6 +219,8 @@ class MeshSpec(_Strict):
     connect: list[str] = Field(default_factory=list, description="Zenoh endpoints to "
                                "connect to, e.g. tcp/127.0.0.1:7447")
     listen: list[str] = Field(default_factory=list, description="endpoints a peer listens on")
+    tls: str | None = Field(None, description="folder of the site's certificates "
+                            "(`ommatidia certs`): join over mutual TLS")
 
 
 class GeoOrigin(_Strict):

@@ -25,7 +25,7 @@ DOCKERFILE = DEPLOY / "Dockerfile"
 SYSTEMD = DEPLOY / "systemd"
 ZENOH = DEPLOY / "zenoh"
 
-MESH_SERVICES = {"router", "sim", "cam1", "cam2", "cam3", "drone1", "drone2", "evaluator"}
+MESH_SERVICES = {"certs", "router", "sim", "cam1", "cam2", "cam3", "drone1", "drone2", "evaluator"}
 SCENE = "street-busy"
 
 
@@ -150,7 +150,11 @@ def test_compose_commands_are_valid(compose):
     for name, service in compose["services"].items():
         args = parse_cli(service_argv(name, service), name)
         if args.command == "router":
-            assert args.listen == "tcp/0.0.0.0:7447", name
+            assert args.listen == "tls/0.0.0.0:7447", name
+            assert args.tls == "/certs" and load_site(args.site).name == site.name, name
+            continue
+        if args.command == "certs":
+            assert args.out == "/certs" and load_site(args.scene).name == site.name, name
             continue
         assert args.command in ("sim", "camera", "drone", "evaluate"), f"{name}: {args.command}"
         assert load_site(args.scene).name == site.name, f"{name}: site {args.scene}"
@@ -165,7 +169,11 @@ def test_compose_commands_are_valid(compose):
             seen_drones[args.id] = args.mavlink
         if args.command == "sim":
             sims.append(args)
-        assert environment(service).get("OMMATIDIA_CONNECT") == "tcp/router:7447", name
+        # over mutual TLS, with the certificates the certs service made
+        env = environment(service)
+        assert env.get("OMMATIDIA_CONNECT") == "tls/router:7447", name
+        assert env.get("OMMATIDIA_TLS") == "/certs", name
+        assert "certs:/certs:ro" in service.get("volumes", []), f"{name}: no certificates"
         depends = service.get("depends_on") or {}
         assert "router" in depends, f"{name}: does not depend on the router"
     # the sim waits for every camera of the site: each needs its agent
@@ -303,7 +311,8 @@ def test_drone_unit_runs_a_drone_of_the_site():
 def test_camera_env_example_endpoints():
     example = env_file((SYSTEMD / "camera.env.example").read_text())
     for endpoint in example["OMMATIDIA_CONNECT"].split(","):
-        assert re.fullmatch(r"tcp/[\w.\-]+:\d+", endpoint.strip()), endpoint
+        assert re.fullmatch(r"tls/[\w.\-]+:\d+", endpoint.strip()), endpoint
+    assert example["OMMATIDIA_TLS"] == "/etc/ommatidia/certs"
 
 
 def test_router_unit_runs_a_router():
@@ -315,8 +324,9 @@ def test_router_unit_runs_a_router():
     assert argv[0] == "/opt/ommatidia/bin/ommatidia"
     args = parse_cli(argv[1:], "ommatidia-router.service")
     assert args.command == "router"
-    assert args.listen == "tcp/0.0.0.0:7447"
+    assert args.listen == "tls/0.0.0.0:7447"
     assert args.config == "/etc/ommatidia/router.json"
+    assert args.tls == "/etc/ommatidia/certs" and args.site == "/etc/ommatidia/site.toml"
 
 
 # -- Zenoh configurations ---------------------------------------------------------------
@@ -356,5 +366,36 @@ def test_zenoh_configs_open_real_sessions():
             assert str(router.info.zid()) in {str(z) for z in client.info.routers_zid()}
         finally:
             client.close()
+    finally:
+        router.close()
+
+
+@pytest.mark.timeout(60)
+def test_compose_tls_chain_works_for_real(compose, tmp_path):
+    """The compose file's certs command, its router's TLS and access control, and an
+    agent's environment: a camera joins; the same camera with another site's
+    certificates does not."""
+    zenoh = pytest.importorskip("zenoh")
+    from services.cli import main
+    from services.mesh import MeshError, open_session, resolve_settings
+    services = compose["services"]
+    certs = parse_cli(service_argv("certs", services["certs"]), "certs")
+    assert main(["certs", certs.scene, "--out", str(tmp_path / "certs")]) == 0
+    router_args = parse_cli(service_argv("router", services["router"]), "router")
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    router = zenoh.open(zenoh.Config.from_json5(json.dumps(router_config(
+        endpoint, str(ZENOH / "router.json"), str(tmp_path / "certs"),
+        load_site(router_args.site)))))
+    try:
+        cam = open_session(resolve_settings(endpoint, "client", tls=str(tmp_path / "certs"),
+                                            identity="cam1"))
+        try:
+            assert str(router.info.zid()) in {str(z) for z in cam.info.routers_zid()}
+        finally:
+            cam.close()
+        assert main(["certs", certs.scene, "--out", str(tmp_path / "other")]) == 0
+        with pytest.raises(MeshError):
+            open_session(resolve_settings(endpoint, "client", tls=str(tmp_path / "other"),
+                                          identity="cam1"))
     finally:
         router.close()

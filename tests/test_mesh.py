@@ -17,11 +17,7 @@ from services.status import agent_status
 from services.up import free_port, wait_for_port
 from sim_bridge.site import load_site
 
-
-def ommatidia(*args, env=None, **kw):
-    return subprocess.Popen([sys.executable, "-m", "services.cli", *args],
-                            env={**os.environ, **(env or {})}, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, **kw)
+from processes import ommatidia, stop
 
 
 @pytest.fixture
@@ -33,17 +29,6 @@ def router():
     yield endpoint
     proc.send_signal(signal.SIGTERM)
     proc.wait(10)
-
-
-def stop(*procs):
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    for p in procs:
-        try:
-            p.wait(10)
-        except subprocess.TimeoutExpired:
-            p.kill()
 
 
 def wait_alive(endpoint, site, ids, timeout=30):

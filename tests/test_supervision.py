@@ -31,13 +31,13 @@ def children_of(pid: int) -> list[tuple[int, list[str]]]:
     return found
 
 
-def run_and_kill(tmp_path, victim: str) -> tuple[subprocess.Popen, str, dict]:
-    """`up --restart` on street-sparse with ``victim`` SIGKILLed at frame 30: the
-    process, what it said, and its JSON."""
+def run_and_kill(tmp_path, victim: str, *more: str) -> tuple[subprocess.Popen, str, dict]:
+    """`up --restart` on street-sparse (with ``more`` flags) with ``victim`` SIGKILLed
+    at frame 30: the process, what it said, and its JSON."""
     out = tmp_path / "run.json"
     up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "street-sparse",
                            "--frames", str(FRAMES), "--restart", "--deadline-ms", "100",
-                           "--json", str(out)], stdout=subprocess.PIPE,
+                           "--json", str(out), *more], stdout=subprocess.PIPE,
                           stderr=subprocess.PIPE, text=True)
     said: list[str] = []
     reader = threading.Thread(target=lambda: said.extend(iter(lambda: up.stderr.read(64), "")),
@@ -53,7 +53,8 @@ def run_and_kill(tmp_path, victim: str) -> tuple[subprocess.Popen, str, dict]:
         while frame() < 30 and up.poll() is None and time.monotonic() < give_up:
             time.sleep(0.1)
         target = [pid for pid, cmd in children_of(up.pid)
-                  if (cmd[3:4] == [victim]) or (cmd[3:4] == ["camera"] and victim in cmd)]
+                  if (cmd[3:4] == [victim])
+                  or (cmd[3:4] in (["camera"], ["drone"]) and victim in cmd)]
         assert len(target) == 1, children_of(up.pid)
         os.kill(target[0], signal.SIGKILL)
         up.wait(240)
@@ -87,3 +88,18 @@ def test_a_dead_simulator_ends_the_run_with_the_metrics_of_what_was_seen(tmp_pat
     assert summary["interrupted"] is True
     assert 25 <= summary["tracking"]["ground_plane"]["num_frames"] < FRAMES
     assert summary["tracking"]["ground_plane"]["mota"] > 85
+
+
+def test_a_killed_drone_agent_is_restarted_and_flies_on(tmp_path):
+    """SIGKILL drone1's agent in flight: the bridge holds its vehicle (the link is lost),
+    the others go on without waiting for it, and the restarted agent takes the flying
+    vehicle over again and reports to the end."""
+    up, text, summary = run_and_kill(tmp_path, "drone1", "--drones", "2")
+    assert up.returncode == 0, text[-3000:]
+    assert "up: drone1 exited with code -9; restarting it" in text
+    assert not summary["interrupted"]
+    assert summary["tracking"]["ground_plane"]["num_frames"] == FRAMES
+    assert summary["tracking"]["ground_plane"]["mota"] > 85
+    reported = summary["drones"]["frames_reported"]
+    assert reported["drone2"] == FRAMES  # never waited on the dead one, never stalled
+    assert FRAMES // 2 < reported["drone1"] < FRAMES  # down for a while, then back
