@@ -49,6 +49,8 @@ from .viewpoints import DEFAULT_POLICY, ViewpointChooser, centre_viewpoints, che
 
 #: No viewpoint recommendation for this long: hold (the issue's failsafe).
 VIEWPOINT_TIMEOUT_S = 1.0
+#: armed and this high above home: already flying (an agent restarted in flight)
+AIRBORNE_M = 1.0
 #: How long --goto may take before giving up.
 GOTO_TIMEOUT_S = 120.0
 
@@ -95,17 +97,31 @@ class Flight:
         return (np.array(ned_to_site(ned, self.home)), np.array(ned_velocity_to_site(vel)),
                 ned_yaw_to_site(math.degrees(yaw)))
 
+    def wait_state(self, timeout_s: float) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """:meth:`state` once telemetry has come (None if none within ``timeout_s``)."""
+        give_up = time.monotonic() + timeout_s
+        while (state := self.state()) is None and time.monotonic() < give_up:
+            time.sleep(0.05)
+        return state
+
     # -- phases -----------------------------------------------------------------------------
     def take_off(self, progress: Callable[[str], None] = say, health_timeout_s: float = 120.0
                  ) -> None:
         """Heartbeat, health, telemetry rates, arm and climb to the flight height, then
-        the setpoint-following mode holding where the drone is."""
+        the setpoint-following mode holding where the drone is.  A vehicle already armed
+        in the air (this agent restarted in flight: the autopilot has held it since the
+        link dropped) is taken over where it is: the autopilots refuse a takeoff then."""
         autopilot = self.link.wait_heartbeat(timeout_s=30.0)
         progress(f"{self.drone_id}: {autopilot.value} autopilot on {self.link.url}")
         waited = self.link.wait_healthy(health_timeout_s, on_progress=lambda s: progress(
             f"{self.drone_id}: {s}"))
         progress(f"{self.drone_id}: vehicle healthy after {waited:.1f} s")
         self.link.request_message_rates()
+        state = self.wait_state(timeout_s=5.0)
+        if self.link.armed and state is not None and state[0][2] > AIRBORNE_M:
+            progress(f"{self.drone_id}: already flying at {state[0][2]:.1f} m; taking over")
+            self.resume()
+            return
         height = float(self.spec.start[2])
         self.link.takeoff(height)
         self.link.wait_altitude(height, tolerance_m=0.5, timeout_s=60.0)

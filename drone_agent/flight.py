@@ -511,8 +511,9 @@ class FlightLink:
             self.send_position_target(north, east, down, yaw_rad)
             self.set_mode("OFFBOARD")
         else:
-            if self.mode != "GUIDED":
-                self.set_mode("GUIDED")
+            # always asked for: the mode of the last heartbeat (1 Hz) can be a second old,
+            # and still say GUIDED just after a hold switched to LOITER
+            self.set_mode("GUIDED")
             self.send_position_target(north, east, down, yaw_rad)
 
     def send_position_target(self, north: float, east: float, down: float, yaw_rad: float,

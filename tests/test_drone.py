@@ -104,6 +104,37 @@ def test_no_viewpoint_for_a_second_means_hold(flight):
     wait_until(lambda: f.link.mode in ("GUIDED", "OFFBOARD"), 3, "setpoint mode again")
 
 
+def test_a_viewpoint_right_after_a_hold_is_flown(flight):
+    # the last heartbeat still says GUIDED when the hold's LOITER is already in effect:
+    # resuming must not trust it, or every setpoint after it is refused
+    f, ep = flight
+    f.step(None)
+    for _ in range(10):
+        f.step(np.array([6.0, 14.0, 10.0, 0.0]))
+        time.sleep(0.05)
+    wait_until(lambda: ep.vehicle.target() is not None, 3, "a setpoint taken")
+    assert ep.stats().refused_setpoints == 0
+    assert f.link.mode in ("GUIDED", "OFFBOARD") or ep.style == "px4"
+
+
+def test_an_agent_restarted_in_flight_takes_the_vehicle_over(flight):
+    # the first agent dies in the air; the next finds the vehicle armed and flying and
+    # follows setpoints from there (a takeoff would be refused: it is not on the ground)
+    f, ep = flight
+    f.link.close()
+    url = f.link.url
+    said = []
+    again = Flight(SITE, "drone1", FlightLink(url))
+    try:
+        again.take_off(progress=said.append, health_timeout_s=20)
+        assert any("already flying" in line for line in said), said
+        assert again.streaming and ep.stats().rejected_commands == 0
+        goto(again, np.array([12.0, 16.0, 11.0, 45.0]), timeout_s=30)
+        assert ep.stats().refused_setpoints == 0
+    finally:
+        again.link.close()
+
+
 def test_a_lost_link_stops_the_stream_without_an_error(flight):
     f, ep = flight
     ep.stop()
