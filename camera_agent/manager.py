@@ -10,6 +10,12 @@ serves the in-process pipeline and a networked agent alike:
    Hungarian), creates local trackers for unmatched ones, and the Kalman-consensus
    filter (eq. 4-5) fuses everything.
 
+A camera restarted mid-run starts a fresh tracker set: its local ids begin past any its
+earlier life gave out (:data:`camera_agent.tracks.LIFE_ID_BLOCK`), so the neighbours'
+tables cannot mistake its new trackers for old ones, and a tracker linked to a
+neighbour's whose table names an earlier-life id of ours takes that id back
+(:meth:`CameraTracker._take_back`): the camera reports its people as before the restart.
+
 The paper runs the filter before the manager.  We link first and fuse second, so that a
 neighbour's tracker matched this frame contributes its information this frame rather
 than the next; births from neighbours are fused in the same call for the same reason.
@@ -365,6 +371,8 @@ class CameraTracker:
             for cam, lid in msg.lookup.get(int(nid), {}).items():
                 if cam != self.camera_id:
                     lut.setdefault(cam, lid)
+                else:
+                    self._take_back(k, lid)
         older = (their_birth < t.births[local]) | (
             (their_birth == t.births[local]) & (their_gid < t.global_ids[local]))
         # Two trackers of one camera are two people: an id another local tracker holds
@@ -373,6 +381,20 @@ class CameraTracker:
         t.global_ids[local[older]] = their_gid[older]
         t.births[local[older]] = their_birth[older]
         t.confirmed[local] = True
+
+    def _take_back(self, k: int, earlier: int) -> None:
+        """Tracker ``k`` is linked to a neighbour's whose look-up table names
+        ``earlier`` as our tracker of that person.  If an earlier life of this camera
+        (before a restart) gave out that id and no tracker here holds it, ``k`` takes it
+        back: the restarted camera reports the people it tracked under the ids it had
+        (sec. 4.3's tables are what survives the restart, at the neighbours)."""
+        t = self.tracks
+        if t.issued_here(earlier) or earlier == t.ids[k] or (t.ids == earlier).any():
+            return
+        before = t.ids[k]
+        t.ids[k] = earlier
+        t.lookup[k][self.camera_id] = earlier
+        self.detection_trackers[self.detection_trackers == before] = earlier
 
     def estimates(self) -> TrackEstimates:
         return _estimates(self.tracks)

@@ -62,6 +62,17 @@ class TrackerConfig:
     merge_appearance: float = 0.4     # (gallery cosine distance) are one person
 
 
+#: A tracker set's local ids start at LIFE_ID_BLOCK per frame of the first frame it
+#: sees (modulo LOCAL_ID_SPACE, below the 32 bits of the local id).  A camera restarted
+#: mid-run (a fresh tracker set) so never reissues ids its earlier life gave out, which
+#: its neighbours' trackers and look-up tables still hold: a reissued number would be
+#: taken for another person's.  A life from frame 0 starts at 1, as before.  Clashing
+#: would take a life that created more than LIFE_ID_BLOCK trackers per frame on average,
+#: or a tracker alive since LOCAL_ID_SPACE / LIFE_ID_BLOCK frames ago (9.7 days at 10 Hz).
+LIFE_ID_BLOCK = 256
+LOCAL_ID_SPACE = 2 ** 31
+
+
 def global_id_base(camera_id: str) -> int:
     """Global (consensus) ids of trackers born at a camera: a 21-bit hash of the camera
     id above the 32-bit local id, so ids are unique across the network without
@@ -116,6 +127,7 @@ class TrackSet:
     time: float | None = None
     frame: int = 0
     next_id: int = 1
+    first_id: int = 1  # the first local id of this life (see LIFE_ID_BLOCK)
 
     def __post_init__(self) -> None:
         B, D = self.config.gallery_budget, self.feature_dim
@@ -181,6 +193,11 @@ class TrackSet:
     def _own_ids(self, ids: np.ndarray) -> np.ndarray:
         return (global_id_base(self.owner) + ids).astype(np.int64)
 
+    def issued_here(self, local_id: int) -> bool:
+        """Whether this life gave out ``local_id`` (else an earlier life of the camera
+        did, or nobody)."""
+        return self.first_id <= local_id < self.next_id
+
     def fresh_global_ids(self, n: int) -> np.ndarray:
         """``n`` consensus ids of our own that no tracker has held: they take numbers
         from the local id counter, which skips them."""
@@ -197,6 +214,8 @@ class TrackSet:
             self.x, self.P = predict(self.x, self.P, transition_matrix(dt),
                                      process_noise(dt, self.config.accel_std,
                                                    self.config.shape_std))
+        if self.time is None and self.next_id == self.first_id:  # a life's first frame
+            self.first_id = self.next_id = 1 + (frame * LIFE_ID_BLOCK) % LOCAL_ID_SPACE
         self.time, self.frame = time, frame
         self.misses = self.misses + 1
 

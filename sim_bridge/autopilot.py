@@ -50,6 +50,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal, Self
 
+import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from .site import Site
@@ -156,6 +157,12 @@ HOVER_THROTTLE_PERCENT = 50
 GPS_SATELLITES = 12
 MAX_TICK_STEP_S = 1.0  # a stalled loop catches up at most this much physics at once
 REFUSAL_LOG_INTERVAL_S = 1.0
+#: Setpoints beyond this rate (after a burst of SETPOINT_BURST, which a network that
+#: bunches packets may deliver at once) are refused: a client looping out of control or
+#: flooding the link, not a controller (the drone agent streams 20 Hz; ArduPilot's
+#: GUIDED is fed at up to 50 Hz).
+MAX_SETPOINT_RATE_HZ = 100.0
+SETPOINT_BURST = 20
 TCP_MAX_PENDING_BYTES = 1 << 20  # a client that stops reading loses telemetry beyond this
 
 
@@ -469,6 +476,7 @@ class AutopilotEndpoint(_Served):
         self._now = 0.0
         self._last_tick: float | None = None
         self._last_setpoint = -math.inf
+        self._setpoint_budget, self._budget_time = float(SETPOINT_BURST), 0.0
         self._refused = self._rejected = self._bad = 0
         self._last_refusal_log = -math.inf
         self._after_ack: list = []
@@ -686,7 +694,13 @@ class AutopilotEndpoint(_Served):
         self._ack(msg, command, result)
 
     def _on_setpoint(self, msg) -> None:
+        """A streamed setpoint, refused when it comes too fast, cannot be flown, or is a
+        position outside the geofence (as ArduCopter's fence refuses GUIDED destinations
+        beyond it: the drone keeps its previous target rather than fly to the edge)."""
         if not self._addressed_here(msg, component=False):
+            return
+        if not self._within_setpoint_rate():
+            self._refuse_setpoint(f"setpoints faster than {MAX_SETPOINT_RATE_HZ:g} Hz")
             return
         try:
             setpoint = setpoint_from_local_ned(
@@ -696,6 +710,11 @@ class AutopilotEndpoint(_Served):
             self._refuse_setpoint(str(exc))
             return
         v = self.vehicle
+        if setpoint.position is not None and v.fence.clamp_target(
+                np.asarray(setpoint.position, float))[1]:
+            self._refuse_setpoint(f"position {np.round(setpoint.position, 2).tolist()} is "
+                                  "outside the geofence")
+            return
         if self.style == "ardupilot":
             if v.mode not in (Mode.GUIDED, Mode.TAKEOFF):
                 self._refuse_setpoint("ArduCopter flies setpoints in GUIDED only")
@@ -705,6 +724,16 @@ class AutopilotEndpoint(_Served):
                 return
         self._last_setpoint = self._now
         v.set_setpoint(setpoint)
+
+    def _within_setpoint_rate(self) -> bool:
+        """A token bucket: MAX_SETPOINT_RATE_HZ on average, SETPOINT_BURST at once."""
+        self._setpoint_budget = min(float(SETPOINT_BURST), self._setpoint_budget
+                                    + (self._now - self._budget_time) * MAX_SETPOINT_RATE_HZ)
+        self._budget_time = self._now
+        if self._setpoint_budget < 1.0:
+            return False
+        self._setpoint_budget -= 1.0
+        return True
 
     def _refuse_setpoint(self, reason: str) -> None:
         self._refused += 1

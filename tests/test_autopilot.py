@@ -325,7 +325,7 @@ def test_ardupilot_guided_takeoff_setpoints_and_landing(bridge):
     assert (stats.breaches, stats.clamped, stats.refused_setpoints) == (0, 0, 0)
 
 
-def test_ardupilot_refuses_bad_setpoints_clamps_to_the_fence_and_holds(bridge):
+def test_ardupilot_refuses_bad_and_out_of_fence_setpoints_and_holds(bridge):
     fleet, gcs = bridge()
     gcs.wait_healthy()
     assert gcs.set_mode(GUIDED) == ACCEPTED
@@ -338,17 +338,15 @@ def test_ardupilot_refuses_bad_setpoints_clamps_to_the_fence_and_holds(bridge):
     gcs.setpoint(0, (1.0, 0.0, -3.0))  # accelerations too
     gcs.command(m.MAV_CMD_REQUEST_MESSAGE, m.MAVLINK_MSG_ID_HEARTBEAT)  # a round trip
     assert fleet.stats()["d1"].refused_setpoints == 4
-    # 100 m north is outside the fence (y <= 8): the drone flies to its edge instead
-    edge = 8.0 - 0.1 - HOME[1]
-    deadline = time.monotonic() + 6.0
-    while time.monotonic() < deadline:
+    # 100 m north is outside the fence (y <= 8): refused, the drone keeps its target
+    gcs.setpoint(TYPE_MASK_POSITION, (2.0, 1.0, -3.0))
+    before = gcs.recv("POSITION_TARGET_LOCAL_NED", until=lambda t: abs(t.x - 2.0) < 1e-3)
+    for _ in range(5):
         gcs.setpoint(TYPE_MASK_POSITION, (100.0, 0.0, -3.0))
-        pos = gcs.conn.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=0.05)
-        if pos is not None and abs(pos.x - edge) < 0.05:
-            break
-    else:
-        raise AssertionError("never reached the fence edge")
-    assert gcs.recv("POSITION_TARGET_LOCAL_NED").x == pytest.approx(edge)
+        time.sleep(0.05)
+    gcs.command(m.MAV_CMD_REQUEST_MESSAGE, m.MAVLINK_MSG_ID_HEARTBEAT)
+    assert fleet.stats()["d1"].refused_setpoints == 9
+    assert gcs.recv("POSITION_TARGET_LOCAL_NED").x == pytest.approx(before.x)
     # a velocity stream that stops: after setpoint_timeout_s the drone brakes and holds
     gcs.stream(0.6, TYPE_MASK_VELOCITY, vel=(0.0, 2.0, 0.0))
     gcs.recv("LOCAL_POSITION_NED", until=lambda p: math.hypot(p.vx, p.vy) < 0.05)
@@ -358,7 +356,28 @@ def test_ardupilot_refuses_bad_setpoints_clamps_to_the_fence_and_holds(bridge):
     assert math.dist((held.x, held.y, held.z), (again.x, again.y, again.z)) < 0.03
     assert gcs.mode() == GUIDED  # ArduCopter stays in GUIDED
     stats = fleet.stats()["d1"]
-    assert stats.breaches == 0 and stats.clamped >= 1 and stats.refused_setpoints == 4
+    assert stats.breaches == 0 and stats.clamped == 0 and stats.refused_setpoints == 9
+
+
+def test_a_setpoint_flood_is_refused_beyond_the_rate_limit(bridge):
+    from sim_bridge.autopilot import MAX_SETPOINT_RATE_HZ, SETPOINT_BURST
+    fleet, gcs = bridge()
+    gcs.wait_healthy()
+    assert gcs.set_mode(GUIDED) == ACCEPTED
+    assert gcs.command(m.MAV_CMD_COMPONENT_ARM_DISARM, 1) == ACCEPTED
+    assert gcs.command(m.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3.0) == ACCEPTED
+    gcs.recv("LOCAL_POSITION_NED", until=lambda p: p.z < -2.9)
+    start = time.monotonic()
+    for _ in range(400):  # as fast as the socket takes them
+        gcs.setpoint(TYPE_MASK_POSITION, (1.0, 1.0, -3.0))
+    gcs.command(m.MAV_CMD_REQUEST_MESSAGE, m.MAVLINK_MSG_ID_HEARTBEAT)  # a round trip
+    allowed = SETPOINT_BURST + (time.monotonic() - start) * MAX_SETPOINT_RATE_HZ
+    refused = fleet.stats()["d1"].refused_setpoints
+    assert 400 - allowed - 1 <= refused < 400
+    # a controller's pace after it is taken again, and the vehicle flies it
+    time.sleep(0.3)
+    gcs.fly_to((2.0, 1.0, -3.0))
+    assert fleet.stats()["d1"].refused_setpoints == refused
 
 
 def test_message_intervals_and_data_streams(bridge):

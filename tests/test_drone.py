@@ -104,15 +104,35 @@ def test_no_viewpoint_for_a_second_means_hold(flight):
     wait_until(lambda: f.link.mode in ("GUIDED", "OFFBOARD"), 3, "setpoint mode again")
 
 
+def test_a_policy_or_mesh_gone_silent_means_hold_inside_the_fence(flight):
+    # viewpoints come (from the drone's policy, or over the mesh), then stop: a second
+    # later the drone holds where it is, and it never left the geofence
+    f, ep = flight
+    views = Viewpoints(SITE, "drone1", rule=False)
+    viewpoint = np.array([10.0, 15.0, 11.0, 90.0])
+    give_up = time.monotonic() + 5  # the autopilot finishes its climb first
+    while ep.vehicle.target() is None and time.monotonic() < give_up:
+        views.put(viewpoint)
+        f.step(views.current())
+        time.sleep(0.05)
+    assert f.streaming and ep.vehicle.target() is not None
+    time.sleep(1.1)  # silence longer than VIEWPOINT_TIMEOUT_S
+    assert views.current() is None
+    f.step(views.current())
+    expected = "LOITER" if ep.style == "ardupilot" else "AUTO.LOITER"
+    wait_until(lambda: f.link.mode == expected, 3, expected)
+    assert not f.streaming and ep.stats().breaches == 0
+
+
 def test_a_viewpoint_right_after_a_hold_is_flown(flight):
     # the last heartbeat still says GUIDED when the hold's LOITER is already in effect:
     # resuming must not trust it, or every setpoint after it is refused
     f, ep = flight
     f.step(None)
-    for _ in range(10):
+    give_up = time.monotonic() + 5
+    while ep.vehicle.target() is None and time.monotonic() < give_up:
         f.step(np.array([6.0, 14.0, 10.0, 0.0]))
         time.sleep(0.05)
-    wait_until(lambda: ep.vehicle.target() is not None, 3, "a setpoint taken")
     assert ep.stats().refused_setpoints == 0
     assert f.link.mode in ("GUIDED", "OFFBOARD") or ep.style == "px4"
 

@@ -303,3 +303,43 @@ def test_each_detection_names_the_tracker_it_went_to():
     gid_a = a.consensus_ids(owners[:2])
     assert set(gid_a) == set(trackers["b"].estimates().global_ids)
     assert a.consensus_ids(np.array([owners[0], 10_000])).tolist() == [gid_a[0], -1]
+
+
+def test_a_restarted_camera_takes_its_people_back_under_their_ids():
+    # a and b both see two people; b dies at frame 10 and a fresh tracker takes its
+    # place at frame 16: it must report them under b's old local ids and the network's
+    # consensus ids, and never reissue an id its earlier life gave out
+    cams = {"a": camera(0, 0, 0), "b": camera(30, 0, 180)}
+    graph = {"a": ["b"], "b": ["a"]}
+    trackers = make(cams)
+
+    def people(k):
+        return ([1, 2], np.stack([walk([12, -2], [0.4, 0.0], k), walk([16, 3], [-0.3, 0.1], k)]),
+                {"a", "b"})
+
+    for k in range(10):
+        step(trackers, cams, graph, people(k), k)
+    before = {int(g): int(i) for i, g in zip(trackers["b"].estimates().ids,
+                                              trackers["b"].estimates().global_ids)}
+    assert len(before) == 2
+    alone = {"a": trackers["a"]}
+    for k in range(10, 16):  # b is down: a goes on alone
+        step(alone, cams, {}, people(k), k)
+    trackers["b"] = make(["b"])["b"]
+    for k in range(16, 20):
+        step(trackers, cams, graph, people(k), k)
+    b = trackers["b"]
+    assert b.tracks.first_id == 1 + 16 * 256  # this life's ids start after the earlier's
+    est = b.estimates()
+    assert {int(g): int(i) for i, g in zip(est.ids, est.global_ids)} == before
+    # the ids it took back are the earlier life's, not issued by this one
+    assert not any(b.tracks.issued_here(int(i)) for i in est.ids)
+
+
+def test_a_life_from_frame_zero_numbers_its_trackers_from_one():
+    trackers = make(["a"])
+    cams = {"a": camera(0, 0, 0)}
+    for k in range(3):
+        step(trackers, cams, {}, ([4], walk([12, 0], [0.3, 0], k)[None], {"a"}), k)
+    t = trackers["a"].tracks
+    assert t.first_id == 1 and list(t.ids) == [1]
