@@ -13,6 +13,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
+
 from protocol import as_json_bytes, decode, encode
 from sim_bridge.site import load_site
 
@@ -180,9 +182,11 @@ def fault_sweep(scene: str = "street-busy", frames: int | None = None,
 
 
 def _faulted_run(scene: str, seed: int, frames: int | None, deadline_ms: float,
-                 actions: dict[int, Callable]) -> dict:
+                 actions: dict[int, Callable]) -> tuple[dict, float]:
     """One `up`-like run built here (router, evaluator, cameras, sim) so that faults can
-    be timed by frame: ``actions[k](mesh)`` runs once the truth of frame k is out."""
+    be timed by frame: ``actions[k](mesh)`` runs once the truth of frame k is out.
+    Returns the tracking scores and the longest wait between two frames' truth (ms):
+    how long the fault stalled the sequence."""
     import json
     import queue
     import tempfile
@@ -194,6 +198,12 @@ def _faulted_run(scene: str, seed: int, frames: int | None, deadline_ms: float,
 
     site = load_site(scene)
     seen: queue.Queue[int] = queue.Queue()
+    arrivals: list[float] = []
+
+    def on_truth(sample) -> None:
+        arrivals.append(time.perf_counter())
+        seen.put(decode_truth(sample.payload.to_bytes()).frame)
+
     mesh = LocalMesh()
     with tempfile.TemporaryDirectory() as tmp:
         try:
@@ -205,8 +215,7 @@ def _faulted_run(scene: str, seed: int, frames: int | None, deadline_ms: float,
                 mesh.start(cam.id, "camera", scene, "--id", cam.id,
                            "--deadline-ms", str(deadline_ms))
             session = open_session(MeshSettings(connect=(mesh.endpoint,)))
-            watch = session.declare_subscriber(
-                keys.truth(site.name), lambda s: seen.put(decode_truth(s.payload.to_bytes()).frame))
+            watch = session.declare_subscriber(keys.truth(site.name), on_truth)
             mesh.start("sim", "sim", scene, "--no-drones", "--seed", str(seed),
                        *(["--frames", str(frames)] if frames else []))
             pending = dict(sorted(actions.items()))
@@ -222,7 +231,8 @@ def _faulted_run(scene: str, seed: int, frames: int | None, deadline_ms: float,
             session.close()
         finally:
             mesh.stop()
-        return json.loads(Path(f"{tmp}/run.json").read_text())["tracking"]
+        gaps = np.diff(arrivals) if len(arrivals) > 1 else np.zeros(1)
+        return json.loads(Path(f"{tmp}/run.json").read_text())["tracking"], 1e3 * gaps.max()
 
 
 def _kill(name: str) -> Callable:
@@ -250,11 +260,12 @@ def restart_report(scene: str = "street-busy", seed: int = 0, frames: int | None
                 {150: lambda mesh: (_kill("router")(mesh), _revive("router")(mesh))}}
     lines = [f"agent and router restarts, {scene}, seed {seed}, deadline {deadline_ms:.0f} ms",
              f"{'run':>36s} {'ground MOTA':>11s} {'IDF1':>6s} {'frames':>6s} "
-             f"{'cam2 MOTA':>9s} {'IDF1':>6s}"]
+             f"{'cam2 MOTA':>9s} {'IDF1':>6s} {'longest frame gap ms':>20s}"]
     for label, actions in runs.items():
-        scores = _faulted_run(scene, seed, frames, deadline_ms, actions)
+        scores, gap_ms = _faulted_run(scene, seed, frames, deadline_ms, actions)
         ground, cam2 = scores["ground_plane"], scores["image_plane"]["per_camera"]["cam2"]
         lines.append(f"{label:>36s} {ground['mota']:11.1f} {ground['idf1']:6.1f} "
-                     f"{ground['num_frames']:6d} {cam2['mota']:9.1f} {cam2['idf1']:6.1f}")
+                     f"{ground['num_frames']:6d} {cam2['mota']:9.1f} {cam2['idf1']:6.1f} "
+                     f"{gap_ms:20.0f}")
         print(lines[-1], file=sys.stderr, flush=True)
     return "\n".join(lines)
