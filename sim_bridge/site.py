@@ -189,13 +189,15 @@ class SensorModel(_Strict):
     max_range_m: PositiveFloat = Field(
         50.0, description="people farther than this from the camera centre are never "
                           "detected (also the evaluation range)")
-    box_noise_frac: NonNegativeFloat = Field(
+    # Positive, not merely non-negative: the tracker's measurement covariance R comes
+    # from these noises, and zero noise would make it singular.
+    box_noise_frac: PositiveFloat = Field(
         0.05, description="std of each box corner, as a fraction of the box height")
     false_positive_rate: NonNegativeFloat = Field(
         0.5, description="Poisson mean of false positives per camera per frame")
     depth_noise_rel: NonNegativeFloat = Field(
         0.02, description="depth noise std grows by this much per metre of range")
-    depth_noise_abs: NonNegativeFloat = Field(
+    depth_noise_abs: PositiveFloat = Field(
         0.05, description="depth noise std at zero range, m (std = rel*range + abs)")
     appearance_dim: Annotated[int, Field(ge=16)] = Field(
         512, description="dimension of the unit appearance feature")

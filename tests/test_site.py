@@ -91,6 +91,7 @@ def test_relative_base_and_trajectory_file(tmp_path):
     ('[pedestrians]\ntrajectory_file = "nowhere.csv"\n', "pedestrians", "not found"),
     ('[[drones]]\nid = "cam1"\nstart = [0, 0, 10]\n', "drones", "duplicate"),
     ('[tracker]\nmax_mises = 3\n', "tracker", "unknown tracker setting 'max_mises'"),
+    ('[sensor]\nbox_noise_frac = 0\n', "sensor.box_noise_frac", "greater than 0"),
     ('[tracker]\nmax_misses = -3\n', "tracker", "must be >= 0"),
     ('[[drones]]\nid = "c50"\nstart = [0, 0, 10]\n[[drones]]\nid = "c60200"\nstart = [0, 0, 10]\n',
      "drones", "hash alike"),
