@@ -60,15 +60,22 @@ def ca_certificate(folder: str | Path) -> Path:
     return Path(folder) / f"{CA_NAME}.pem"
 
 
+def missing(folder: str | Path, ids: list[str]) -> list[Path]:
+    """The files of the CA and of ``ids`` that ``folder`` lacks."""
+    paths = [ca_certificate(folder)]
+    for agent_id in ids:
+        files = files_of(folder, agent_id)
+        paths += [files.certificate, files.private_key]
+    return [p for p in paths if not p.is_file()]
+
+
 def check_folder(folder: str | Path, agent_id: str) -> AgentFiles:
     """The CA certificate and ``agent_id``'s files in ``folder``, or a :class:`CertError`
     naming the first one missing (before any connection is tried)."""
-    files = files_of(folder, agent_id)
-    for path in (ca_certificate(folder), files.certificate, files.private_key):
-        if not path.is_file():
-            raise CertError(f"{path}: file not found (make it with `ommatidia certs SITE "
-                            f"--out {folder}`)")
-    return files
+    for path in missing(folder, [agent_id]):
+        raise CertError(f"{path}: file not found (make it with `ommatidia certs SITE "
+                        f"--out {folder}`)")
+    return files_of(folder, agent_id)
 
 
 def _name(common_name: str, site: str):
@@ -150,7 +157,12 @@ def make_certificates(site: Site, out: str | Path, days: int = 365,
     except OSError as err:
         raise CertError(f"{out}: cannot create the folder: {err.strerror}") from None
     ca_pem, ca_key_path = ca_certificate(out), out / f"{CA_NAME}.key"
-    if ca_pem.is_file() and ca_key_path.is_file():
+    if ca_pem.is_file() and not ca_key_path.is_file():
+        # a new CA here would silently void every certificate already on the devices
+        raise CertError(f"{ca_pem}: the site CA is here but not its key {ca_key_path.name} "
+                        "(removed with --no-ca-key?): put the key back to sign more "
+                        "certificates, or use an empty folder for a new CA")
+    if ca_pem.is_file():
         try:
             ca_key = serialization.load_pem_private_key(ca_key_path.read_bytes(), None)
             ca_cert = x509.load_pem_x509_certificate(ca_pem.read_bytes())

@@ -175,9 +175,9 @@ def up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | N
 @contextlib.contextmanager
 def certificates(site: Site, tls: str | None):
     """The certificate folder to run with: None (plain TCP), a temporary folder of new
-    certificates (``tls == ""``, removed afterwards), or ``tls`` itself, filled if it
-    has no CA yet."""
-    from .certs import ca_certificate, make_certificates
+    certificates (``tls == ""``, removed afterwards), or ``tls`` itself, completed with
+    its CA (a new one if it has none) when an identity of the site has no files there."""
+    from .certs import identities, make_certificates, missing
     if tls is None:
         yield None
     elif tls == "":
@@ -185,7 +185,7 @@ def certificates(site: Site, tls: str | None):
             make_certificates(site, folder, days=1)
             yield folder
     else:
-        if not ca_certificate(tls).is_file():
+        if missing(tls, identities(site)):
             make_certificates(site, tls)
         yield str(Path(tls).resolve())
 

@@ -7,6 +7,7 @@ import stat
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -96,6 +97,11 @@ def test_missing_certificates_and_bad_settings_are_clear_errors(site, tmp_path, 
         router_config("tls/127.0.0.1:1", tls=certs)
     with pytest.raises(MeshError, match="listen on a tls/ endpoint"):
         router_config("tcp/127.0.0.1:1", tls=certs, site=site)
+    lone = tmp_path / "lone"
+    make_certificates(site, lone, keep_ca_key=False)
+    (lone / "cam1.pem").unlink()
+    with pytest.raises(CertError, match="the site CA is here but not its key"):
+        make_certificates(site, lone)  # a new CA would void the devices' certificates
     (tmp_path / "ca.pem").write_text("not a certificate")
     (tmp_path / "ca.key").write_text("nor a key")
     with pytest.raises(CertError, match="not a PEM certificate and key"):
@@ -296,3 +302,19 @@ def test_drones_fly_and_track_over_tls(tmp_path):
     assert not record["interrupted"]
     assert record["drones"]["frames_reported"] == {"drone1": 16, "drone2": 16}
     assert record["tracking"]["ground_plane"]["mota"] > 50.0
+
+
+def test_up_completes_a_certificate_folder_with_the_same_ca(site, tmp_path):
+    from services.up import certificates
+    make_certificates(site, tmp_path)
+    ca = (tmp_path / "ca.pem").read_bytes()
+    (tmp_path / "drone2.key").unlink()
+    with certificates(site, str(tmp_path)) as folder:
+        assert folder == str(tmp_path.resolve())
+        assert (tmp_path / "drone2.key").is_file()
+    assert (tmp_path / "ca.pem").read_bytes() == ca
+    with certificates(site, "") as temporary:  # throw-away certificates, removed after
+        assert (Path(temporary) / "cam1.pem").is_file()
+    assert not Path(temporary).exists()
+    with certificates(site, None) as nothing:
+        assert nothing is None
