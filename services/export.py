@@ -24,7 +24,7 @@ numpy traceback would not say where to look.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -66,17 +66,21 @@ def write_mot_boxes(path: str | Path, rows: Iterable[Sequence[float]]) -> None:
     _write_lines(path, lines)
 
 
-def read_mot_boxes(path: str | Path) -> FrameTracks:
+def read_mot_boxes(path: str | Path,
+                   keep: Callable[[int, list[str]], bool] | None = None) -> FrameTracks:
     """Read a MOTChallenge text file into ``{frame: (ids, boxes_xyxy)}``, frames from 0.
 
-    Only the first six columns are used; confidence and the remaining columns are
-    accepted but ignored, like py-motmetrics does by default, so ground truth and result
-    files from other trackers read the same way.
+    The first six columns make the box; the others (confidence, class, visibility) are
+    accepted and only read by ``keep(line_number, fields)``, which says whether a row
+    is read at all (all rows without it, as py-motmetrics does by default, so ground
+    truth and result files from other trackers read the same way).
     """
     frames: dict[int, tuple[list[int], list[list[float]]]] = {}
     for number, fields in _data_lines(path):
         if len(fields) < 6:
             raise TrackFileError(path, number, f"expected at least 6 comma-separated fields, got {len(fields)}")
+        if keep is not None and not keep(number, fields):
+            continue
         frame = _parse_int(path, number, fields[0], "frame") - 1
         if frame < 0:
             raise TrackFileError(path, number, "MOTChallenge frames start at 1")

@@ -24,7 +24,7 @@ from camera_agent.video import (VIDEO_NOISE, VIDEO_TRACKER, Detector, FrameSourc
                                 VideoCamera, VideoError)
 
 from .evaluator import hypothesis_boxes
-from .export import FrameTracks
+from .ground_truth import GroundTruth, read_ground_truth
 from .metrics import ImagePlaneAccumulator
 
 #: The IoU thresholds the image-plane scores are given at.
@@ -87,7 +87,7 @@ class VideoRun:
 
     video: VideoCamera
     tracker: CameraTracker
-    truth: FrameTracks | None
+    truth: GroundTruth | None
     writer: TrackVideoWriter | None
 
 
@@ -130,7 +130,6 @@ def open_video_camera(args) -> VideoCamera:
 def open_video_run(args) -> VideoRun:
     """`ommatidia video`'s parts from its arguments: the camera, then the ground truth
     and the output."""
-    from .ground_truth import read_ground_truth
     video = open_video_camera(args)
     truth = read_ground_truth(args.gt) if args.gt else None
     source = video.source
@@ -141,7 +140,7 @@ def open_video_run(args) -> VideoRun:
     return VideoRun(video, tracker, truth, writer)
 
 
-def run_video(video: VideoCamera, tracker: CameraTracker, truth: FrameTracks | None = None,
+def run_video(video: VideoCamera, tracker: CameraTracker, truth: GroundTruth | None = None,
               frames: int | None = None, writer: TrackVideoWriter | None = None,
               progress: Callable[[int, int], None] | None = None) -> VideoRecord:
     """Track one camera's frames (at most ``frames``) and score the tracks' boxes
@@ -160,7 +159,6 @@ def run_video(video: VideoCamera, tracker: CameraTracker, truth: FrameTracks | N
     messages, the camera cycle of the in-process pipeline's single-view mode.  Ctrl-C
     ends the run and keeps what was scored."""
     scores = {t: ImagePlaneAccumulator(t) for t in IOU_THRESHOLDS} if truth is not None else {}
-    empty = (np.zeros(0, dtype=np.int64), np.zeros((0, 4)))
     source, camera = video.source, video.camera
     total = frames or source.frame_count or 0
     seconds = dict.fromkeys(("tracker", "scoring"), 0.0)
@@ -174,8 +172,10 @@ def run_video(video: VideoCamera, tracker: CameraTracker, truth: FrameTracks | N
             tracker.fuse([])
             ids, hyp = hypothesis_boxes(camera, tracker.estimates(), np.inf)
             t1 = time.perf_counter()
-            for accumulator in scores.values():
-                accumulator.add(*truth.get(frame.index, empty), ids, hyp)
+            if truth is not None:
+                scored = truth.scored(frame.index, ids, hyp)
+                for accumulator in scores.values():
+                    accumulator.add(*scored)
             if writer is not None:
                 writer.write(frame.image, ids, hyp)
             seconds["tracker"] += t1 - t0

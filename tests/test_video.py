@@ -68,15 +68,48 @@ def test_cvml_boxes_are_corners_of_persons_by_frame(tmp_path):
     assert ids.tolist() == [9, 15]  # the group's box is not a person
     np.testing.assert_allclose(boxes, [[85, 160, 115, 240], [0.5, 0.0, 20.5, 40.5]])
     assert frames[2][0].size == 0 and frames[2][1].shape == (0, 4)
-    assert read_ground_truth(path)[1][0].tolist() == [9]
+    assert read_ground_truth(path).targets[1][0].tolist() == [9]
 
 
 def test_motchallenge_ground_truth_reads_by_suffix(tmp_path):
     path = tmp_path / "gt.txt"
     write_mot_boxes(path, [(0, 3, 10.0, 20.0, 40.0, 100.0), (5, 3, 12.0, 20.0, 42.0, 100.0)])
-    frames = read_ground_truth(path)
+    frames = read_ground_truth(path).targets
     assert list(frames) == [0, 5]
     np.testing.assert_allclose(frames[5][1], [[12, 20, 42, 100]], atol=1e-3)
+
+
+MOT17_GT = """\
+1,1,10,20,30,80,1,1,1.0
+1,2,100,20,30,80,0,1,0.2
+1,3,200,20,30,80,1,7,1.0
+1,4,300,20,60,40,1,3,1.0
+2,1,12,20,30,80,1,1,0.9
+"""
+
+
+def test_motchallenge_flags_and_classes_decide_what_is_scored(tmp_path):
+    # MOT16/17 columns 7 and 8: a row marked 0 is ignored, only pedestrians (class 1)
+    # are targets; a static person (7) is a distractor; a car (3) is nobody
+    path = tmp_path / "gt.txt"
+    path.write_text(MOT17_GT)
+    truth = read_ground_truth(path)
+    assert {f: ids.tolist() for f, (ids, _) in truth.targets.items()} == {0: [1], 1: [1]}
+    assert truth.distractors[0][0].tolist() == [3]
+    # a track on the target scores, one on the static person is left out (neither a
+    # match nor a false positive), one on the car is a false positive
+    boxes = np.array([[9, 19, 39, 99], [199, 19, 229, 99], [299, 19, 359, 59.0]])
+    gt_ids, gt_boxes, ids, kept = truth.scored(0, np.array([7, 8, 9]), boxes)
+    assert gt_ids.tolist() == [1] and ids.tolist() == [7, 9]
+    np.testing.assert_allclose(kept, boxes[[0, 2]])
+    # plain rows (MOT15, our exports) are all pedestrians to score
+    plain = tmp_path / "plain.txt"
+    plain.write_text("1,5,10,20,30,80\n1,6,50,20,30,80,-1,-1,-1,-1\n")
+    assert read_ground_truth(plain).targets[0][0].tolist() == [5, 6]
+    bad = tmp_path / "bad.txt"
+    bad.write_text("1,5,10,20,30,80,1,walker,1\n")
+    with pytest.raises(TrackFileError, match=r"bad.txt:1: class 'walker' is not a number"):
+        read_ground_truth(bad)
 
 
 @pytest.mark.parametrize("text, says", [
@@ -101,7 +134,7 @@ def test_missing_ground_truth_is_named(tmp_path):
 
 @needs(PETS_GT)
 def test_pets_ground_truth_counts():
-    frames = read_ground_truth(PETS_GT)
+    frames = read_ground_truth(PETS_GT).targets
     assert len(frames) == 795 and min(frames) == 0 and max(frames) == 794
     assert len({int(i) for ids, _ in frames.values() for i in ids}) == 19
     assert sum(len(ids) for ids, _ in frames.values()) == 4650
@@ -161,7 +194,7 @@ def test_missing_and_unreadable_sources_are_named(tmp_path):
 def pets_frames():
     if not (VIDEO.exists() and PETS_GT.exists()):
         pytest.skip(f"shared data missing: {VIDEO} or {PETS_GT}")
-    truth = read_ground_truth(PETS_GT)
+    truth = read_ground_truth(PETS_GT).targets
     frames = [f for f in FrameSource(VIDEO).frames(limit=201) if f.index % 50 == 0]
     return [(f.image, truth[f.index][1]) for f in frames]
 
