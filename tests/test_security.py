@@ -318,3 +318,20 @@ def test_up_completes_a_certificate_folder_with_the_same_ca(site, tmp_path):
     assert not Path(temporary).exists()
     with certificates(site, None) as nothing:
         assert nothing is None
+
+
+@pytest.mark.parametrize("args, says", [
+    (["router", "--listen", "tls/127.0.0.1:1", "--tls", "{certs}"], "--tls needs --site"),
+    (["router", "--listen", "tcp/127.0.0.1:1", "--tls", "{certs}", "--site", SITE],
+     "listen on a tls/ endpoint"),
+    (["router", "--listen", "tls/127.0.0.1:1", "--tls", "{certs}/nowhere", "--site", SITE],
+     "nowhere/ca.pem: file not found"),
+    (["certs", SITE, "--out", "/proc/no-such-place"], "cannot create the folder"),
+    (["status", "--tls", "{certs}", "--connect", "tcp/127.0.0.1:1"], "tls/ endpoints"),
+])
+def test_tls_mistakes_on_the_command_line_are_one_clear_line(certs, args, says):
+    done = subprocess.run([sys.executable, "-m", "services.cli",
+                           *(a.replace("{certs}", certs) for a in args)],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode != 0 and says in done.stderr, done.stderr
+    assert "Traceback" not in done.stderr
