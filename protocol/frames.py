@@ -97,6 +97,13 @@ ROTATION_ATOL = 1e-6
 rotation built from angles, far below anything that is not a rotation."""
 
 
+
+def _within(deviation: np.ndarray, atol: float) -> bool:
+    """Every entry within ``atol`` of zero (NaN is not): np.allclose with rtol 0, at a
+    fraction of its cost on every sensor frame."""
+    return not deviation.size or bool(np.abs(deviation).max() <= atol)
+
+
 class SensorMessage(WireModel):
     """One camera's detections at one frame, with the camera's pose and intrinsics
     (simulator -> that camera's agent)."""
@@ -136,8 +143,7 @@ class SensorMessage(WireModel):
     def _check_class_probs(cls, probs: np.ndarray) -> np.ndarray:
         if len(probs) and probs.shape[1] < 2:
             raise ValueError(f"class_probs: need at least 2 classes, got {probs.shape[1]}")
-        if (probs <= 0).any() or not np.allclose(probs.sum(axis=1), 1.0, rtol=0,
-                                                 atol=PROBABILITY_ATOL):
+        if (probs <= 0).any() or not _within(probs.sum(axis=1) - 1.0, PROBABILITY_ATOL):
             raise ValueError("class_probs: every row must be positive and sum to 1")
         return probs
 
@@ -146,7 +152,7 @@ class SensorMessage(WireModel):
     def _check_rotation(cls, rotation: np.ndarray) -> np.ndarray:
         with np.errstate(over="ignore", invalid="ignore"):  # huge entries: inf, refused below
             gram = rotation.T @ rotation
-        if not np.allclose(gram, np.eye(3), rtol=0, atol=ROTATION_ATOL):
+        if not _within(gram - np.eye(3), ROTATION_ATOL):
             raise ValueError("rotation: not orthonormal")
         if np.linalg.det(rotation) <= 0:
             raise ValueError("rotation: determinant is not +1 (a reflection)")
