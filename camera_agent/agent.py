@@ -48,6 +48,9 @@ FRAMES_AHEAD_LIMIT = 64
 """A neighbour's message for a frame this far beyond the agent's own is refused: no
 simulator or clock runs that far ahead of a live agent, and such frames would sit in the
 inbox for ever (a spoofer's "timestamp from the future")."""
+#: A video camera's ids are numbered from wall-clock ticks of this rate (see
+#: camera_agent.tracks.LIFE_ID_BLOCK: under 256 new trackers per tick).
+VIDEO_LIFE_TICKS_HZ = 4.0
 
 
 class CameraAgent:
@@ -82,8 +85,12 @@ class CameraAgent:
             if shared is not None:
                 raise SiteError(f"{camera_id}: a video camera does not classify")
             self.realtime = True
+            # its frames count from 0 at every start: its ids take a wall-clock origin
+            # (quarter seconds), so a restarted video camera never reissues the ids its
+            # neighbours still hold from its earlier life
             self.tracker = CameraTracker(camera_id, VIDEO_TRACKER, VIDEO_NOISE,
-                                         video.extractor.dim)
+                                         video.extractor.dim,
+                                         life_origin=int(time.time() * VIDEO_LIFE_TICKS_HZ))
         else:
             self.tracker = CameraTracker(camera_id, site.tracker_config(),
                                          site.sensor_noise(), site.sensor.appearance_dim)

@@ -100,10 +100,12 @@ class CameraTracker:
     """One camera's distributed tracker (static camera, or a drone's camera)."""
 
     def __init__(self, camera_id: str, config: TrackerConfig = TrackerConfig(),
-                 noise: SensorNoise = SensorNoise(), feature_dim: int = 512):
+                 noise: SensorNoise = SensorNoise(), feature_dim: int = 512,
+                 life_origin: int | None = None):
+        """``life_origin``: see :attr:`TrackSet.life_origin` (None: the first frame)."""
         self.camera_id = camera_id
         self.noise = noise
-        self.tracks = TrackSet(camera_id, config, feature_dim)
+        self.tracks = TrackSet(camera_id, config, feature_dim, life_origin=life_origin)
         self.timings = Timings()
         self._own = Contributions.empty()
         self._heard: dict[str, int] = {}  # neighbour -> the last frame it was heard

@@ -63,7 +63,8 @@ class TrackerConfig:
 
 
 #: A tracker set's local ids start at LIFE_ID_BLOCK per frame of the first frame it
-#: sees (modulo LOCAL_ID_SPACE, below the 32 bits of the local id).  A camera restarted
+#: sees, or per tick of its ``life_origin`` (modulo LOCAL_ID_SPACE, below the 32 bits of
+#: the local id).  A camera restarted
 #: mid-run (a fresh tracker set) so never reissues ids its earlier life gave out, which
 #: its neighbours' trackers and look-up tables still hold: a reissued number would be
 #: taken for another person's.  A life from frame 0 starts at 1, as before.  Clashing
@@ -128,6 +129,9 @@ class TrackSet:
     frame: int = 0
     next_id: int = 1
     first_id: int = 1  # the first local id of this life (see LIFE_ID_BLOCK)
+    #: what numbers this life's ids instead of its first frame: for a camera whose
+    #: frames count from 0 at every start (a video camera's own clock), a wall-clock tick
+    life_origin: int | None = None
 
     def __post_init__(self) -> None:
         B, D = self.config.gallery_budget, self.feature_dim
@@ -215,7 +219,8 @@ class TrackSet:
                                      process_noise(dt, self.config.accel_std,
                                                    self.config.shape_std))
         if self.time is None and self.next_id == self.first_id:  # a life's first frame
-            self.first_id = self.next_id = 1 + (frame * LIFE_ID_BLOCK) % LOCAL_ID_SPACE
+            origin = frame if self.life_origin is None else self.life_origin
+            self.first_id = self.next_id = 1 + (origin * LIFE_ID_BLOCK) % LOCAL_ID_SPACE
         self.time, self.frame = time, frame
         self.misses = self.misses + 1
 

@@ -343,3 +343,18 @@ def test_a_life_from_frame_zero_numbers_its_trackers_from_one():
         step(trackers, cams, {}, ([4], walk([12, 0], [0.3, 0], k)[None], {"a"}), k)
     t = trackers["a"].tracks
     assert t.first_id == 1 and list(t.ids) == [1]
+
+
+def test_a_life_origin_other_than_the_first_frame_numbers_the_ids():
+    # a video camera counts its frames from 0 at every start: a wall-clock origin
+    # numbers its trackers instead, so two lives never share ids
+    cams = {"a": camera(0, 0, 0)}
+    lives = []
+    for origin in (1000, 1001):
+        tracker = {"a": CameraTracker("a", TrackerConfig(), feature_dim=D, life_origin=origin)}
+        for k in range(3):
+            step(tracker, cams, {}, ([4, 5], np.stack([walk([12, 0], [0.3, 0], k),
+                                                       walk([14, 3], [0.2, 0], k)]), {"a"}), k)
+        lives.append(set(tracker["a"].tracks.ids.tolist()))
+    assert min(lives[0]) == 1 + 1000 * 256 and min(lives[1]) == 1 + 1001 * 256
+    assert not lives[0] & lives[1]
