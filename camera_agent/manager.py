@@ -391,7 +391,7 @@ class CameraTracker:
         back: the restarted camera reports the people it tracked under the ids it had
         (sec. 4.3's tables are what survives the restart, at the neighbours)."""
         t = self.tracks
-        if t.issued_here(earlier) or earlier == t.ids[k] or (t.ids == earlier).any():
+        if t.issued_here(earlier) or (t.ids == earlier).any():
             return
         before = t.ids[k]
         t.ids[k] = earlier

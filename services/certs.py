@@ -23,6 +23,8 @@ from pathlib import Path
 
 from sim_bridge.site import Site
 
+from .mesh import MeshError
+
 CA_NAME = "ca"
 ROUTER_ID = "router"
 #: the services' identities besides the site's cameras and drones
@@ -31,8 +33,9 @@ SERVICE_IDS = (ROUTER_ID, "sim", "evaluator", "recorder", "status")
 DEFAULT_ROUTER_NAMES = ("localhost", "127.0.0.1", "router")
 
 
-class CertError(RuntimeError):
-    """Certificates could not be made or found; the message names the file."""
+class CertError(MeshError):
+    """Certificates could not be made or found; the message names the file.  A mesh
+    error: without its certificates a process cannot join."""
 
 
 @dataclass(frozen=True)
@@ -69,13 +72,12 @@ def missing(folder: str | Path, ids: list[str]) -> list[Path]:
     return [p for p in paths if not p.is_file()]
 
 
-def check_folder(folder: str | Path, agent_id: str) -> AgentFiles:
-    """The CA certificate and ``agent_id``'s files in ``folder``, or a :class:`CertError`
-    naming the first one missing (before any connection is tried)."""
+def check_folder(folder: str | Path, agent_id: str) -> None:
+    """A :class:`CertError` naming the first of the CA certificate and ``agent_id``'s
+    files that ``folder`` lacks (before any connection is tried)."""
     for path in missing(folder, [agent_id]):
         raise CertError(f"{path}: file not found (make it with `ommatidia certs SITE "
                         f"--out {folder}`)")
-    return files_of(folder, agent_id)
 
 
 def _name(common_name: str, site: str):

@@ -14,7 +14,6 @@ from drone_agent.beliefs import CLASSIFIED_THRESHOLD
 from drone_agent.viewpoints import DEFAULT_POLICY, POLICIES, PolicyError, ViewpointChooser
 from sim_bridge.site import SiteError, load_site
 
-from .certs import CertError
 from .export import TrackFileError
 from .mesh import MeshError
 from .pipeline import MODES, RunRecord, run_scene
@@ -834,9 +833,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ommatidia: {err}", file=sys.stderr)
         return 2
     except MeshError as err:
-        print(f"ommatidia: {err}", file=sys.stderr)
-        return 1
-    except CertError as err:
         print(f"ommatidia: {err}", file=sys.stderr)
         return 1
     except (PolicyError, CalibrationError, ReplayError, VideoError, TrackFileError) as err:

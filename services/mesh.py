@@ -53,11 +53,8 @@ class MeshSettings:
                             f"{', '.join(plain) or 'none'}")
         if self.identity is None:
             raise MeshError("--tls: this process has no identity to join as")
-        from .certs import CertError, check_folder
-        try:
-            check_folder(self.tls, self.identity)
-        except CertError as err:
-            raise MeshError(str(err)) from None
+        from .certs import check_folder
+        check_folder(self.tls, self.identity)
 
     def zenoh_config(self) -> dict:
         """The JSON5 configuration of a session with these settings."""
@@ -224,16 +221,13 @@ def router_config(listen: str, config_file: str | None = None, tls: str | None =
                                    "gossip": {"enabled": False}})
     if tls is not None:
         from .access import access_control
-        from .certs import ROUTER_ID, CertError, check_folder
+        from .certs import ROUTER_ID, check_folder
         if not listen.startswith("tls/"):
             raise MeshError(f"--tls: listen on a tls/ endpoint, got {listen}")
         if site is None:
             raise MeshError("--tls needs --site: the access control comes from the site's "
                             "cameras, drones and graph")
-        try:
-            check_folder(tls, ROUTER_ID)
-        except CertError as err:
-            raise MeshError(str(err)) from None
+        check_folder(tls, ROUTER_ID)
         config["transport"] = tls_transport(tls, ROUTER_ID, listen=True)
         config["access_control"] = access_control(site)
     return config

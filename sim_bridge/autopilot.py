@@ -710,8 +710,7 @@ class AutopilotEndpoint(_Served):
             self._refuse_setpoint(str(exc))
             return
         v = self.vehicle
-        if setpoint.position is not None and v.fence.clamp_target(
-                np.asarray(setpoint.position, float))[1]:
+        if setpoint.position is not None and v.fence.outside(setpoint.position):
             self._refuse_setpoint(f"position {np.round(setpoint.position, 2).tolist()} is "
                                   "outside the geofence")
             return

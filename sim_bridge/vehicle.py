@@ -161,13 +161,17 @@ class Geofence:
         """Whether a point on the ground lies within the fence's horizontal extent."""
         return self.x_min <= x <= self.x_max and self.y_min <= y <= self.y_max
 
+    def outside(self, point) -> bool:
+        """Whether a target (x, y, z) lies outside the fence or below its floor."""
+        point = np.asarray(point, float)
+        return bool(np.any(point < self.lower(floor=True)) or np.any(point > self.upper()))
+
     def clamp_target(self, point: np.ndarray) -> tuple[np.ndarray, bool]:
         """A target moved inside the fence and above the floor (a standoff inside the
         walls), and whether it was outside the fence to begin with."""
         lo, hi = self.lower(floor=True), self.upper()
-        outside = bool(np.any(point < lo) or np.any(point > hi))
         clamped = np.clip(point, lo + TARGET_STANDOFF_M, hi - TARGET_STANDOFF_M)
-        return clamped, outside
+        return clamped, self.outside(point)
 
 
 # -- commands and state -----------------------------------------------------------------
