@@ -103,6 +103,7 @@ class CameraAgent:
         self.received: dict[str, int] = {}  # tracker messages per sender
         self._session = None
         self._track_subs: dict[str, object] = {}  # neighbour -> its tracks subscriber
+        self._late: dict[str, frozenset[str]] = {}  # what -> who missed the last deadline
 
     # -- callbacks (Zenoh threads) ----------------------------------------------------
     def _decode_from(self, sample, decoder, what: str):
@@ -169,6 +170,22 @@ class CameraAgent:
             while (any(self._belief_frames.get(p, -1) < frame for p in wanted)
                    and (left := give_up - time.monotonic()) > 0):
                 self._arrived.wait(left)
+            self._report_late("beliefs", frame,
+                              {p for p in wanted if self._belief_frames.get(p, -1) < frame})
+
+    def _report_late(self, what: str, frame: int, missing: set[str]) -> None:
+        """Log which peers' ``what`` missed this frame's deadline, when that changes
+        (not every frame of a dead neighbour): in frame-synchronous mode a late message
+        is why an agent's numbers differ from `ommatidia run`'s."""
+        missing = frozenset(missing)
+        if missing == self._late.get(what, frozenset()):
+            return
+        self._late[what] = missing
+        if missing:
+            say(f"{self.camera_id}: frame {frame}: fused without the {what} of "
+                f"{', '.join(sorted(missing))} (deadline {1e3 * self.deadline:.0f} ms)")
+        else:
+            say(f"{self.camera_id}: frame {frame}: every neighbour's {what} in time again")
 
     def set_pose(self, drone: str, position: np.ndarray, yaw_deg: float) -> None:
         """A drone's latest pose (a drone's agent sets its own from telemetry)."""
@@ -232,6 +249,7 @@ class CameraAgent:
             while (not wanted <= self._inbox[frame].keys()
                    and (left := give_up - time.monotonic()) > 0):
                 self._arrived.wait(left)
+            self._report_late("tracks", frame, wanted - self._inbox[frame].keys())
             inbox = [m for sender, m in self._inbox.pop(frame).items() if sender in wanted]
             for old in [f for f in self._inbox if f <= frame]:
                 del self._inbox[old]
@@ -266,6 +284,10 @@ class CameraAgent:
             self.tracker.observe(s.frame, s.time, cam, s.boxes, s.depth, s.features)
         pub_tracks.put(encode(self.tracker.outgoing()))
         computing = time.perf_counter() - start
+        if computing > self.deadline:
+            # its neighbours have given up on this frame's message by now
+            say(f"{self.camera_id}: frame {frame}: observing took {1e3 * computing:.0f} ms, "
+                f"longer than the {1e3 * self.deadline:.0f} ms deadline")
         self._follow_graph()
         inbox = self._neighbour_messages(frame)
         start = time.perf_counter()

@@ -24,6 +24,14 @@ MIN_BOX_PX = 1.0
 #: plane z = 0, which real ground is only to within a few centimetres.  It also keeps R
 #: invertible, since the ground projection itself leaves z no freedom.
 GROUND_Z_STD = 0.05
+#: Std (m), per ground axis, of where a person stands about their box's foot point, on
+#: top of the pixel noise: the bottom centre of a box is the lowest visible part of the
+#: person (the nearer foot mid-stride, a shoe tip), not the body's vertical axis that
+#: ground truth marks, and a footprint is ~0.3 m across.  Chosen for consistency, not
+#: for a score: on the MultiviewX sample's sensor-model detections the position NEES
+#: is 3.8 (median 2.5) without it and 1.9 (median 1.34) with 0.08 m, against 2 (1.39)
+#: for a consistent 2-d measurement (tests/test_calibration.py checks the band).
+FOOT_POINT_STD_M = 0.08
 #: A box whose bottom is this close to the image's lower edge was cut by it: its
 #: bottom is the border, not the feet, and the ground under it is not where the person
 #: stands (metres off for people near the camera).
@@ -107,7 +115,8 @@ def ground_plane_measurements(camera: CalibratedCamera, boxes: np.ndarray,
     through the Jacobian J = d(x, y)/d(u, v) of the ground projection, Sigma = J
     diag(.) J^T.  A pixel covers more ground the farther and the more grazing the ray,
     so far people get a larger R, elongated along the viewing direction, as with depth.
-    Base height: ``GROUND_Z_STD``.  Width and height: two corners each plus the
+    Plus ``FOOT_POINT_STD_M`` on each ground axis (the foot point is not where the
+    person stands, to within a footprint).  Base height: ``GROUND_Z_STD``.  Width and height: two corners each plus the
     relative error of the depth, whose variance is the position covariance along the
     optical axis' ground direction.
 
@@ -129,7 +138,7 @@ def ground_plane_measurements(camera: CalibratedCamera, boxes: np.ndarray,
     J = camera.ground_jacobian(foot)
     stds = np.stack([sigma_px / np.sqrt(2.0), sigma_px], axis=1)
     R = np.zeros((n, 5, 5))
-    R[:, :2, :2] = (J * stds[:, None, :] ** 2) @ np.swapaxes(J, 1, 2)
+    R[:, :2, :2] = (J * stds[:, None, :] ** 2) @ np.swapaxes(J, 1, 2) + FOOT_POINT_STD_M ** 2 * np.eye(2)
     R[:, 2, 2] = GROUND_Z_STD ** 2
     # depth = (R_wc p + t)_z changes by the optical axis' ground components per metre
     axis_xy = camera.world_to_camera[2, :2]

@@ -9,6 +9,7 @@ are wall-clock on a shared machine: read the ratios, not the absolute values.
 from __future__ import annotations
 
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -106,23 +107,25 @@ def mesh_latency(site_path: Path, frames: int) -> dict:
     simulator's median and p95 latency from publishing a frame to the last camera's
     fused output, against the in-process tracking time of the same frames."""
     import re
-    import subprocess
 
     from .up import LocalMesh
 
     site = load_site(site_path)
-    mesh = LocalMesh()
-    try:
-        if mesh.start_router() is None:
-            raise RuntimeError(f"the router did not come up on {mesh.endpoint}")
-        mesh.start("evaluator", "evaluate", str(site_path), "--quiet")
-        for cam in site.cameras:
-            mesh.start(cam.id, "camera", str(site_path), "--id", cam.id, "--deadline-ms", "2000")
-        sim = mesh.start("sim", "sim", str(site_path), "--no-drones", "--frames", str(frames),
-                         stderr=subprocess.PIPE)
-        _, err = sim.proc.communicate(timeout=600)
-    finally:
-        mesh.stop()
+    with tempfile.TemporaryDirectory(prefix="ommatidia-bench-") as logs:
+        mesh = LocalMesh(logs=Path(logs))
+        try:
+            if mesh.start_router() is None:
+                raise RuntimeError(f"the router did not come up on {mesh.endpoint}")
+            mesh.start("evaluator", "evaluate", str(site_path), "--quiet")
+            for cam in site.cameras:
+                mesh.start(cam.id, "camera", str(site_path), "--id", cam.id,
+                           "--deadline-ms", "2000")
+            sim = mesh.start("sim", "sim", str(site_path), "--no-drones", "--frames",
+                             str(frames))
+            sim.proc.wait(timeout=600)
+        finally:
+            mesh.stop()
+        err = mesh.log_of("sim").read_text()
     found = re.search(r"median ([\d.]+) ms, p95 ([\d.]+) ms", err)
     if not found:
         raise RuntimeError(f"no latency line from the simulator: {err[-500:]}")
@@ -133,7 +136,6 @@ def mesh_latency(site_path: Path, frames: int) -> dict:
 
 
 def mesh_report(frames: int = 200) -> str:
-    import tempfile
     lines = [f"mesh latency, {frames} frames of street-busy, every process on this machine",
              f"{'cameras':>8s} {'median ms':>10s} {'p95 ms':>8s} {'in-process ms':>14s} "
              f"{'mesh adds ms':>13s}"]
@@ -156,7 +158,6 @@ def fault_sweep(scene: str = "street-busy", frames: int | None = None,
     neighbours as deployed agents do (not `up`'s reproducible 2 s)."""
     import json
     import subprocess
-    import tempfile
     lines = [f"transport faults, {scene}, seed {seed}, deadline {deadline_ms:.0f} ms, "
              "every process on this machine",
              f"{'loss':>5s} {'delay ms':>8s} {'ground MOTA':>11s} {'IDF1':>6s} "
@@ -189,7 +190,6 @@ def _faulted_run(scene: str, seed: int, frames: int | None, deadline_ms: float,
     how long the fault stalled the sequence."""
     import json
     import queue
-    import tempfile
 
     from protocol import decode_truth, keys
 

@@ -52,6 +52,8 @@ def score_lines(metrics: dict) -> list[str]:
     rows = [(cam, s) for cam, s in img["per_camera"].items()]
     rows.append(("median (image)", img["median"]))
     rows.append(("ground plane", metrics["ground_plane"]))
+    if "ground_plane_centralized" in metrics:
+        rows.append(("  centralized", metrics["ground_plane_centralized"]))
     lines = [f"{'':16s} {'MOTA':>7s} {'IDF1':>7s} {'MOTP':>7s} {'FP':>6s} {'FN':>6s} {'IDSW':>5s}"]
     for name, s in rows:
         lines.append(f"{name:16s} {s['mota']:7.2f} {s['idf1']:7.2f} {s['motp']:7.2f} "
@@ -276,7 +278,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                             args.static_baseline)
     return up(site, args.scene, args.seed, args.frames, args.json, args.out,
               args.deadline_ms, args.port, args.drones, perception, _faults(args),
-              args.record, args.restart, args.tls)
+              args.record, args.restart, args.tls, args.logs)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -674,6 +676,9 @@ def build_parser() -> argparse.ArgumentParser:
     upp.add_argument("--tls", nargs="?", const="", metavar="DIR",
                      help="run the mesh over mutual TLS with access control, with the "
                           "certificates in DIR (default: new ones in a temporary folder)")
+    upp.add_argument("--logs", metavar="DIR",
+                     help="keep each process's output in DIR/<name>.log (default: a "
+                          "temporary folder; a process that dies has its last lines printed)")
     upp.set_defaults(func=cmd_up)
 
     bench = sub.add_parser("bench", help="per-module times next to the paper's, message sizes")

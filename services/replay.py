@@ -8,7 +8,11 @@ camera and feeds the annotated boxes through the project's sensor model
 false positives, re-ID features), without depth, so that every camera places its
 detections on the ground plane from its calibration alone.  The cameras then run the
 distributed tracker exactly as ``ommatidia run`` does (:func:`pipeline.distributed_step`)
-and are scored on the ground plane (1 m gate) and in every image (IoU 0.3).
+and are scored on the ground plane (1 m gate) and in every image (IoU 0.3).  The
+centralized filter (:class:`CentralTracker`, every camera's detections in one tracker,
+as ``ommatidia report``'s centralized rows) tracks the same detections alongside, and
+its ground-plane score comes with the network's: what the sensor model leaves to track,
+apart from what the distributed manager loses.
 
 Choices the dataset leaves open:
 
@@ -45,7 +49,7 @@ from typing import Callable
 import numpy as np
 
 from camera_agent.calibration import CalibratedCamera, load_opencv_camera
-from camera_agent.manager import CameraTracker
+from camera_agent.manager import CameraTracker, CentralTracker
 from camera_agent.measurement import SensorNoise, boxes_isolated
 from camera_agent.tracks import TrackerConfig
 from sim_bridge.sensor import AppearanceModel, CameraSensor, viewing_angles
@@ -332,7 +336,9 @@ def replay(dataset: Dataset, grid: Grid, seed: int = 0,
     config = config or tracker_config_at(rate_hz)
     noise = SensorNoise(model.box_noise_frac, model.depth_noise_rel, model.depth_noise_abs)
     trackers = {c: CameraTracker(c, config, noise, model.appearance_dim) for c in cameras}
+    central = CentralTracker(config, noise, model.appearance_dim)
     ground = GroundPlaneAccumulator(GROUND_GATE_M)
+    ground_central = GroundPlaneAccumulator(GROUND_GATE_M)
     image = {c: ImagePlaneAccumulator(IOU_THRESHOLD) for c in cameras}
     sent_bytes = sent_trackers = 0
     for k, frame in enumerate(dataset.frames):
@@ -341,11 +347,16 @@ def replay(dataset: Dataset, grid: Grid, seed: int = 0,
         for v, (c, cam) in enumerate(cameras.items()):
             observations[c] = _detections(sensors[c], cam, frame, v, detector == "sensor")
         frame_bytes, frame_trackers = distributed_step(trackers, graph, k, t, observations)
+        central.step(k, t, observations.values())
         sent_bytes, sent_trackers = sent_bytes + frame_bytes, sent_trackers + frame_trackers
         estimates = {c: tr.estimates() for c, tr in trackers.items()}
         net_ids, net_xy = network_tracks(estimates)
         on_grid = ((net_xy >= area[0]) & (net_xy <= area[1])).all(axis=1)
         ground.add(frame.ids, frame.positions, net_ids[on_grid], net_xy[on_grid])
+        reference = central.estimates()
+        on_grid = ((reference.x[:, :2] >= area[0]) & (reference.x[:, :2] <= area[1])).all(axis=1)
+        ground_central.add(frame.ids, frame.positions, reference.global_ids[on_grid],
+                           reference.x[on_grid, :2])
         for v, (c, cam) in enumerate(cameras.items()):
             shown = np.isfinite(frame.boxes[:, v, 0])
             image[c].add(frame.ids[shown], frame.boxes[shown, v],
@@ -355,7 +366,8 @@ def replay(dataset: Dataset, grid: Grid, seed: int = 0,
     per_camera = {c: acc.score() for c, acc in image.items()}
     metrics = {"image_plane": {"median": median_score(per_camera),
                                "per_camera": {c: s.as_dict() for c, s in per_camera.items()}},
-               "ground_plane": ground.score().as_dict()}
+               "ground_plane": ground.score().as_dict(),
+               "ground_plane_centralized": ground_central.score().as_dict()}
     n = len(dataset.frames)
     return ReplayRecord(
         str(dataset.root), seed, n, rate_hz, grid, graph, metrics, error, detector,

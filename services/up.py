@@ -24,13 +24,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from drone_agent.viewpoints import DEFAULT_POLICY
-from sim_bridge.site import Site
+from sim_bridge.site import Site, SiteError
 
 from .mesh import LinkFaults, say
 
 STARTUP_S = 20.0
 RECORDER_FINISH_S = 60.0
 MAX_RESTARTS = 5  # per child: an agent that keeps dying is a fault to stop on
+LOG_TAIL_LINES = 20  # of a process that died, printed by `up`
 
 
 @dataclass(frozen=True)
@@ -123,7 +124,10 @@ class LocalMesh:
     control, and every process joins with its own certificate."""
 
     def __init__(self, port: int | None = None, tls: str | None = None,
-                 scene: str | None = None):
+                 scene: str | None = None, logs: Path | None = None):
+        """``logs``: a folder where each process's output goes, ``<name>.log`` (a
+        restarted process appends); None discards it."""
+        self.logs = logs
         self.port = port or free_port()
         self.tls, self.scene = tls, scene
         self.endpoint = f"{'tls' if tls else 'tcp'}/127.0.0.1:{self.port}"
@@ -134,19 +138,35 @@ class LocalMesh:
             self.env["OMMATIDIA_TLS"] = tls
         self.children: list[Child] = []
 
-    def start(self, name: str, *args: str, stdout=subprocess.DEVNULL,
-              stderr=subprocess.STDOUT) -> Child:
-        child = Child(name, self._spawn(args, stdout, stderr), args)
+    def start(self, name: str, *args: str, terminal: bool = False) -> Child:
+        """Start ``ommatidia ARGS`` as ``name``; its output goes to the terminal with
+        ``terminal``, else to its log (or nowhere)."""
+        child = Child(name, self._spawn(name, args, terminal), args)
         self.children.append(child)
         return child
 
-    def _spawn(self, args, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT):
-        return subprocess.Popen(ommatidia(*args), env=self.env, stdout=stdout, stderr=stderr,
-                                text=True)
+    def _spawn(self, name: str, args, terminal: bool = False) -> subprocess.Popen:
+        if terminal:
+            return subprocess.Popen(ommatidia(*args), env=self.env, text=True)
+        if self.logs is None:
+            return subprocess.Popen(ommatidia(*args), env=self.env, stdout=subprocess.DEVNULL,
+                                    stderr=subprocess.STDOUT)
+        with open(self.log_of(name), "a") as log:  # the child keeps its own descriptor
+            return subprocess.Popen(ommatidia(*args), env=self.env, stdout=log,
+                                    stderr=subprocess.STDOUT)
+
+    def log_of(self, name: str) -> Path:
+        return self.logs / f"{name}.log"
+
+    def last_output(self, child: Child, lines: int = LOG_TAIL_LINES) -> list[str]:
+        """The last lines a child wrote to its log (none without logs)."""
+        if self.logs is None or not self.log_of(child.name).is_file():
+            return []
+        return self.log_of(child.name).read_text(errors="replace").splitlines()[-lines:]
 
     def restart(self, child: Child) -> None:
-        """Start a dead child again with the arguments it had (its output discarded)."""
-        child.proc = self._spawn(child.args)
+        """Start a dead child again with the arguments it had."""
+        child.proc = self._spawn(child.name, child.args)
         child.restarts += 1
 
     def start_router(self) -> Child | None:
@@ -163,13 +183,33 @@ def up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | N
        out_dir: str | None, deadline_ms: float, port: int | None = None,
        drones: int = 0, perception: Perception = Perception(),
        faults: LinkFaults = LinkFaults(), record: str | None = None,
-       restart: bool = False, tls: str | None = None) -> int:
+       restart: bool = False, tls: str | None = None, logs: str | None = None) -> int:
     """Run everything; the evaluator's exit code, or the first failing child's.  With
     ``tls`` (a folder; "" for a temporary one) over mutual TLS and access control, with
-    new certificates where the folder has none."""
-    with certificates(site, tls) as folder:
+    new certificates where the folder has none.  Every process but the evaluator (whose
+    progress and table are the run's output) writes to ``<logs>/<name>.log``; without
+    ``logs`` to a temporary folder, so that a process that dies still has its last
+    lines printed."""
+    with certificates(site, tls) as folder, log_folder(logs) as log_dir:
         return _up(site, scene, seed, frames, json_path, out_dir, deadline_ms,
-                   LocalMesh(port, folder, scene), drones, perception, faults, record, restart)
+                   LocalMesh(port, folder, scene, log_dir), drones, perception, faults,
+                   record, restart)
+
+
+@contextlib.contextmanager
+def log_folder(logs: str | None):
+    """``logs`` (created, kept, said where), or a temporary folder removed afterwards."""
+    if logs is None:
+        with tempfile.TemporaryDirectory(prefix="ommatidia-logs-") as folder:
+            yield Path(folder)
+        return
+    path = Path(logs)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise SiteError(f"--logs {logs}: cannot make the folder: {err.strerror}") from None
+    say(f"up: each process's output in {path}/<name>.log")
+    yield path
 
 
 @contextlib.contextmanager
@@ -206,7 +246,7 @@ def _up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | 
             eval_args += ["--json", json_path]
         if out_dir:
             eval_args += ["--out", out_dir]
-        evaluator = mesh.start("evaluator", *eval_args, stdout=None, stderr=None)
+        evaluator = mesh.start("evaluator", *eval_args, terminal=True)
         for cam in site.cameras:
             mesh.start(cam.id, "camera", scene, "--id", cam.id, "--deadline-ms", str(deadline_ms),
                        *perception.baseline_args(), *perception.freeze_args(), *faults.args())
@@ -251,6 +291,10 @@ def _up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | 
                     mesh.restart(child)
                     continue
                 say(f"up: {child.name} exited with code {code}; stopping everything")
+                tail = mesh.last_output(child)
+                if tail:
+                    say(f"up: the last lines of {mesh.log_of(child.name)}:\n"
+                        + "\n".join(f"  {line}" for line in tail))
                 return code or 1
             time.sleep(0.1)
         if recorder is not None:

@@ -15,8 +15,8 @@ from camera_agent.calibration import (CalibratedCamera, CalibrationError, OpenCV
                                       read_opencv_matrix, tsai_distort, tsai_undistort)
 from camera_agent.geometry import PinholeCamera
 from camera_agent.manager import CameraTracker
-from camera_agent.measurement import (SensorNoise, boxes_isolated, frame_measurements,
-                                      ground_plane_measurements)
+from camera_agent.measurement import (FOOT_POINT_STD_M, SensorNoise, boxes_isolated,
+                                      frame_measurements, ground_plane_measurements)
 
 from shared_data import data_root
 
@@ -144,15 +144,50 @@ def test_ground_covariance_grows_with_distance_and_matches_monte_carlo():
     area = np.sqrt(np.linalg.det(meas.R[:, :2, :2]))
     along = np.einsum("i,nij,j->n", direction, meas.R[:, :2, :2], direction)
     assert (np.diff(area) > 0).all() and (np.diff(along) > 0).all()
-    # Monte Carlo: the foot point's noise (u the mean of two corners, v one corner)
+    # Monte Carlo: the foot point's noise (u the mean of two corners, v one corner),
+    # plus where the person stands about it (FOOT_POINT_STD_M)
     rng = np.random.default_rng(1)
     sigma = noise.box_noise_frac * (boxes[:, 3] - boxes[:, 1])
     foot = np.column_stack([0.5 * (boxes[:, 0] + boxes[:, 2]), boxes[:, 3]])
     for k in range(4):
         samples = foot[k] + rng.standard_normal((20000, 2)) * [sigma[k] / np.sqrt(2), sigma[k]]
-        empirical = np.cov(cam.ground_points(samples)[:, :2].T)
+        empirical = np.cov(cam.ground_points(samples)[:, :2].T) + FOOT_POINT_STD_M ** 2 * np.eye(2)
         np.testing.assert_allclose(meas.R[k, :2, :2], empirical, rtol=0.1,
                                    atol=0.05 * np.abs(empirical).max())
+
+
+@needs_multiviewx
+def test_ground_measurements_of_the_sensor_model_are_consistent():
+    """The MultiviewX sample's annotated boxes through the replay's sensor model: the
+    ground measurements' position errors against the annotated positions, in their own
+    R, have the mean (2) and median (1.39) of a chi-square with 2 dof.  Without
+    ``FOOT_POINT_STD_M`` they are 3.8 and 2.5: R too small, gates too tight."""
+    from services.metrics import iou_matrix
+    from services.replay import Grid, _detections, read_wildtrack
+    from sim_bridge.sensor import AppearanceModel, CameraSensor
+    from sim_bridge.site import SensorModel
+    dataset = read_wildtrack(MULTIVIEWX, Grid())
+    model = SensorModel()
+    noise = SensorNoise(model.box_noise_frac, model.depth_noise_rel, model.depth_noise_abs)
+    appearance_seq, sensor_seq = np.random.SeedSequence(0).spawn(2)
+    appearance = AppearanceModel(model, appearance_seq)
+    nees = []
+    for v, (c, cam) in enumerate(dataset.cameras.items()):
+        sensor = CameraSensor(c, cam, model, appearance,
+                              np.random.default_rng(sensor_seq.spawn(1)[0]))
+        for frame in dataset.frames:
+            _, boxes, _, feats = _detections(sensor, cam, frame, v)
+            meas = ground_plane_measurements(cam, boxes, feats, noise)
+            # a detection is the person whose annotated box it overlaps most
+            shown = np.flatnonzero(np.isfinite(frame.boxes[:, v, 0]))
+            truth = frame.positions[shown][iou_matrix(meas.boxes, frame.boxes[shown, v]).argmax(axis=1)]
+            err = meas.z[:, :2] - truth
+            nees.append(np.einsum("ni,ni->n", err, np.linalg.solve(meas.R[:, :2, :2], err[..., None])[..., 0]))
+    nees = np.concatenate(nees)
+    nees = nees[nees < 30]  # false positives and boxes given to a neighbour
+    assert len(nees) > 800
+    assert 1.5 < nees.mean() < 2.5
+    assert 1.0 < np.median(nees) < 1.8
 
 
 @needs_multiviewx

@@ -65,19 +65,26 @@ def test_up_static_baseline_reproduces_run_with_its_classification(tmp_path):
     # five camera processes classify and swap beliefs with their ring neighbours over the
     # router; frame-synchronous, they score what the in-process run scores, to the bit
     flags = ["street-busy", "--static-baseline", "--frames", "40"]
+    logs = tmp_path / "logs"
     mesh = subprocess.run([sys.executable, "-m", "services.cli", "up", *flags, "--json",
-                           str(tmp_path / "up.json")], capture_output=True, text=True,
-                          timeout=240)
+                           str(tmp_path / "up.json"), "--logs", str(logs)],
+                          capture_output=True, text=True, timeout=240)
     assert mesh.returncode == 0, mesh.stderr[-3000:]
     assert "5 camera agents" in mesh.stderr
+    assert {p.stem for p in logs.glob("*.log")} == {"router", "sim", "cam1", "cam2", "cam3",
+                                                   "cam4", "cam5"}
+    # a message later than the deadline would make the numbers differ from `run`'s;
+    # the agents' logs say which and when
+    late = [line for p in logs.glob("cam*.log") for line in p.read_text().splitlines()
+            if "fused without" in line]
     local = subprocess.run([sys.executable, "-m", "services.cli", "run", *flags, "--json",
                             str(tmp_path / "run.json"), "--plot", "none", "--quiet"],
                            capture_output=True, text=True, timeout=240)
     assert local.returncode == 0, local.stderr
     a = json.loads((tmp_path / "up.json").read_text())
     b = json.loads((tmp_path / "run.json").read_text())
-    assert a["tracking"] == b["tracking"]
-    assert a["classification"] == b["classification"]
+    assert a["tracking"] == b["tracking"], late
+    assert a["classification"] == b["classification"], late
     assert a["classification"]["policy"] == "static"
     assert a["classification"]["tc"] > 0  # some fronts are seen within 10 s
 
@@ -223,26 +230,32 @@ def test_a_missing_camera_never_blocks_the_others(router, tmp_path):
         assert evaluator.wait(60) == 0, evaluator.stderr.read()
     finally:
         stop(sim, evaluator, *cams)
+    # cam3's neighbour cam2 says once (not once a frame) that it goes on without it
+    said = cams[1].stderr.read()
+    assert said.count("frame 0: fused without the tracks of cam3 (deadline 50 ms)") == 1, said
+    assert "fused without" not in cams[0].stderr.read()
     data = json.loads((tmp_path / "m.json").read_text())
     assert data["frames"] == 20
     per_cam = data["tracking"]["image_plane"]["per_camera"]
     assert per_cam["cam1"]["mota"] > 50 and per_cam["cam3"]["num_matches"] == 0
 
 
-def test_up_stops_everything_when_a_child_dies():
+def test_up_stops_everything_when_a_child_dies(tmp_path):
+    log = tmp_path / "cam2.log"
     proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "street-sparse",
-                             "--port", str(free_port())], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                             "--port", str(free_port()), "--logs", str(tmp_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         pattern = "services.cli camera street-sparse --id cam2"
         give_up = time.monotonic() + 60
         pid = None
         while pid is None and time.monotonic() < give_up:
             out = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True).stdout
-            pid = int(out.split()[0]) if out.split() else None
+            up = log.is_file() and "cam2: up" in log.read_text()
+            pid = int(out.split()[0]) if out.split() and up else None
             time.sleep(0.2)
         assert pid, "camera agent never started"
-        time.sleep(2.0)
+        time.sleep(1.0)
         os.kill(pid, signal.SIGKILL)
         code = proc.wait(60)
         err = proc.stderr.read()
@@ -250,6 +263,8 @@ def test_up_stops_everything_when_a_child_dies():
         if proc.poll() is None:
             proc.kill()
     assert code != 0 and "cam2 exited" in err
+    # its last output, from its log
+    assert f"the last lines of {log}" in err and "cam2: up, neighbours cam1" in err
     time.sleep(0.5)
     left = subprocess.run(["pgrep", "-f", "services.cli .* street-sparse"], capture_output=True,
                           text=True).stdout.split()

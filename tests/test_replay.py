@@ -58,12 +58,17 @@ def test_cli_replay_prints_the_table_and_writes_the_json(sample_replay):
     # what the run measures today (see the target below): far above chance, so that a
     # break in the calibration, the measurements or the graph shows
     assert ground["mota"] > 10 and ground["idf1"] > 50 and ground["motp"] > 60
+    # the centralized filter on the same detections: what the sensor model leaves to
+    # track (seed 0: MOTA 76.5), apart from what the distributed manager loses
+    central = data["tracking"]["ground_plane_centralized"]
+    assert "centralized" in res.stdout and central["num_gt"] == 434
+    assert central["mota"] > 60 and central["idf1"] > 70
 
 
-@pytest.mark.xfail(strict=True, reason="the issue's target is not reached: with the "
-                   "sensor model's occlusion misses (a camera detects ~45 % of MultiviewX's "
-                   "crowd), box noise and false positives, the distributed manager links "
-                   "and merges wrongly at 2 fps; ground-plane MOTA is 11-29 over seeds 0-4 "
+@pytest.mark.xfail(strict=True, reason="the issue's target is not reached: the "
+                   "distributed manager makes duplicate and drifting trackers from the "
+                   "sensor model's box noise at 2 fps; ground-plane MOTA 14-27 over seeds "
+                   "0-4, where the centralized filter on the same detections scores 63-77 "
                    "(annotated boxes as perfect detections: 82, the next test)")
 def test_cli_replay_reaches_the_target_mota(sample_replay):
     res, path = sample_replay

@@ -280,7 +280,7 @@ def _video_cli(*args: str) -> int:
 @needs(VIDEO, PETS_GT, PETS_CAMERA, MODEL)
 def test_video_cli_tracks_the_start_of_pets(tmp_path, capsys):
     """The first 100 frames of PETS 2009 S2.L1 end to end; the whole sequence scores
-    MOTA 74, IDF1 68 at IoU 0.5 (the README), the bars here leave room for a slower
+    MOTA 73, IDF1 70 at IoU 0.5 (the README), the bars here leave room for a slower
     or different machine's onnxruntime."""
     import json
     out, metrics = tmp_path / "tracks.mp4", tmp_path / "run" / "metrics.json"
