@@ -291,6 +291,17 @@ def test_no_router_is_a_clear_error():
     assert "cannot join the mesh" in res.stderr and "Traceback" not in res.stderr
 
 
+def test_a_log_folder_that_cannot_be_made_is_a_clear_error(tmp_path):
+    taken = tmp_path / "a-file"
+    taken.write_text("not a folder")
+    res = subprocess.run([sys.executable, "-m", "services.cli", "up", "street-sparse",
+                          "--logs", str(taken / "logs")], capture_output=True, text=True,
+                         timeout=60)
+    assert res.returncode == 2
+    assert f"--logs {taken / 'logs'}: cannot make the folder" in res.stderr
+    assert "Traceback" not in res.stderr and "up: router" not in res.stderr
+
+
 def test_keys_refuse_ids_that_would_break_the_key_space():
     assert keys.tracks("street", "cam1") == "ommatidia/street/tracks/cam1"
     with pytest.raises(ValueError, match="cannot be part of a key"):
