@@ -190,9 +190,7 @@ class Flight:
 
 def check_in_fence(fence: Geofence, viewpoint: np.ndarray) -> None:
     """Refuse a viewpoint the drone may not fly to (before taking off for it)."""
-    x, y, z = viewpoint[:3]
-    if not (fence.x_min <= x <= fence.x_max and fence.y_min <= y <= fence.y_max
-            and fence.min_altitude <= z <= fence.max_altitude):
+    if fence.outside(viewpoint[:3]):
         raise DroneError(f"viewpoint {viewpoint.tolist()} is outside the geofence "
                          f"(x {fence.x_min:g}..{fence.x_max:g}, y {fence.y_min:g}.."
                          f"{fence.y_max:g}, z {fence.min_altitude:g}..{fence.max_altitude:g})")
