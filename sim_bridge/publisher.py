@@ -36,6 +36,8 @@ from .site import Site
 from .world import World
 
 EVALUATOR_ID = "evaluator"
+#: Longest wait, once every agent is live, for its sensor subscription to reach the sim.
+SUBSCRIBERS_WAIT_S = 10.0
 
 
 def sensor_message(frame) -> SensorMessage:
@@ -66,6 +68,21 @@ def wait_for_agents(session, site: str, expected: set[str], timeout: float, stop
         if not missing or time.monotonic() > give_up or stop:
             return missing
         time.sleep(0.1)
+
+
+def wait_for_subscribers(publishers: dict, timeout: float, stop: Stop) -> set[str]:
+    """Wait until each agent's sensor publisher has a matching subscriber; returns the
+    agents without one.  An agent subscribes before it declares its liveliness token,
+    but the token and the subscription reach the simulator separately (the router
+    forwards each to whoever declared an interest in it): without this wait a first
+    frame published on a token's word can go to no one, and that camera and its
+    neighbours then fuse frame 0 without each other (seen under load on 2 cores)."""
+    give_up = time.monotonic() + timeout
+    while True:
+        deaf = {a for a, pub in publishers.items() if not pub.matching_status.matching}
+        if not deaf or time.monotonic() > give_up or stop:
+            return deaf
+        time.sleep(0.01)
 
 
 @dataclass(frozen=True)
@@ -197,6 +214,12 @@ def _serve(site, world, name, cams, settings, wait_agents_s, step_timeout_s, rea
         if missing:
             say(f"sim: starting without {', '.join(sorted(missing))} (not up after "
                 f"{wait_agents_s:.0f} s)")
+        deaf = wait_for_subscribers({a: p for a, p in pubs.items()
+                                     if a in (set(cams) | awaited) - missing},
+                                    SUBSCRIBERS_WAIT_S, stop)
+        if deaf:
+            say(f"sim: {', '.join(sorted(deaf))} up but not subscribed to its sensor frames "
+                f"after {SUBSCRIBERS_WAIT_S:.0f} s; starting anyway")
         pub_control.put(encode_control(ControlMessage(event="start", frames=world.frames,
                                                       seed=seed)))
         period = 1.0 / site.frame_rate_hz

@@ -240,6 +240,36 @@ def test_a_missing_camera_never_blocks_the_others(router, tmp_path):
     assert per_cam["cam1"]["mota"] > 50 and per_cam["cam3"]["num_matches"] == 0
 
 
+def test_the_first_frame_waits_for_the_cameras_subscriptions(router):
+    # live cam1 and cam2, but only cam1 subscribed to its sensor frames: the simulator
+    # waits for cam2's subscription (a token alone is not enough), then says so and
+    # goes on; cam1 gets every frame from the first
+    session = open_session(MeshSettings(connect=(router,)))
+    frames = []
+    try:
+        sub = session.declare_subscriber(keys.sensor("street-sparse", "cam1"),
+                                         lambda s: frames.append(s.payload.to_bytes()))
+        tokens = [session.liveliness().declare_token(keys.agent("street-sparse", a))
+                  for a in ("cam1", "cam2", "evaluator")]
+        sim = ommatidia("sim", "street-sparse", "--no-drones", "--frames", "2",
+                        "--wait-agents", "1", "--step-timeout", "0.2",
+                        env={"OMMATIDIA_CONNECT": router})
+        try:
+            assert sim.wait(60) == 0
+        finally:
+            stop(sim)
+        said = sim.stderr.read()
+        for entity in [*tokens, sub]:
+            entity.undeclare()
+    finally:
+        session.close()
+    assert "starting without cam3" in said
+    deaf = [line for line in said.splitlines() if "not subscribed" in line]
+    assert deaf == ["sim: cam2 up but not subscribed to its sensor frames after 10 s; "
+                    "starting anyway"]
+    assert len(frames) == 2
+
+
 def test_up_stops_everything_when_a_child_dies(tmp_path):
     log = tmp_path / "cam2.log"
     proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "street-sparse",
