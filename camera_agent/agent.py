@@ -249,8 +249,9 @@ class CameraAgent:
             while (not wanted <= self._inbox[frame].keys()
                    and (left := give_up - time.monotonic()) > 0):
                 self._arrived.wait(left)
-            self._report_late("tracks", frame, wanted - self._inbox[frame].keys())
-            inbox = [m for sender, m in self._inbox.pop(frame).items() if sender in wanted]
+            arrived = self._inbox.pop(frame)
+            self._report_late("tracks", frame, wanted - arrived.keys())
+            inbox = [m for sender, m in arrived.items() if sender in wanted]
             for old in [f for f in self._inbox if f <= frame]:
                 del self._inbox[old]
             return inbox

@@ -116,9 +116,9 @@ def ground_plane_measurements(camera: CalibratedCamera, boxes: np.ndarray,
     diag(.) J^T.  A pixel covers more ground the farther and the more grazing the ray,
     so far people get a larger R, elongated along the viewing direction, as with depth.
     Plus ``FOOT_POINT_STD_M`` on each ground axis (the foot point is not where the
-    person stands, to within a footprint).  Base height: ``GROUND_Z_STD``.  Width and height: two corners each plus the
-    relative error of the depth, whose variance is the position covariance along the
-    optical axis' ground direction.
+    person stands, to within a footprint).  Base height: ``GROUND_Z_STD``.  Width and
+    height: two corners each plus the relative error of the depth, whose variance is the
+    position covariance along the optical axis' ground direction.
 
     Dropped: boxes under ``MIN_BOX_PX`` (see :func:`cylinder_measurements`), boxes cut
     by the image's lower edge (``BORDER_PX``: no foot point in view) and boxes whose
@@ -138,7 +138,8 @@ def ground_plane_measurements(camera: CalibratedCamera, boxes: np.ndarray,
     J = camera.ground_jacobian(foot)
     stds = np.stack([sigma_px / np.sqrt(2.0), sigma_px], axis=1)
     R = np.zeros((n, 5, 5))
-    R[:, :2, :2] = (J * stds[:, None, :] ** 2) @ np.swapaxes(J, 1, 2) + FOOT_POINT_STD_M ** 2 * np.eye(2)
+    R[:, :2, :2] = ((J * stds[:, None, :] ** 2) @ np.swapaxes(J, 1, 2)
+                    + FOOT_POINT_STD_M ** 2 * np.eye(2))
     R[:, 2, 2] = GROUND_Z_STD ** 2
     # depth = (R_wc p + t)_z changes by the optical axis' ground components per metre
     axis_xy = camera.world_to_camera[2, :2]

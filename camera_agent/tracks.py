@@ -66,9 +66,10 @@ class TrackerConfig:
 #: sees, or per tick of its ``life_origin`` (modulo LOCAL_ID_SPACE, below the 32 bits of
 #: the local id).  A camera restarted mid-run (a fresh tracker set) so never reissues
 #: ids its earlier life gave out, which its neighbours' trackers and look-up tables
-#: still hold: a reissued number would be taken for another person's.  A life from frame 0 starts at 1, as before.  Clashing
-#: would take a life that created more than LIFE_ID_BLOCK trackers per frame on average,
-#: or a tracker alive since LOCAL_ID_SPACE / LIFE_ID_BLOCK frames ago (9.7 days at 10 Hz).
+#: still hold: a reissued number would be taken for another person's.  A life from
+#: frame 0 starts at 1, as before.  Clashing would take a life that created more than
+#: LIFE_ID_BLOCK trackers per frame on average, or a tracker alive since
+#: LOCAL_ID_SPACE / LIFE_ID_BLOCK frames ago (9.7 days at 10 Hz).
 LIFE_ID_BLOCK = 256
 LOCAL_ID_SPACE = 2 ** 31
 

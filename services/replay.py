@@ -351,12 +351,11 @@ def replay(dataset: Dataset, grid: Grid, seed: int = 0,
         sent_bytes, sent_trackers = sent_bytes + frame_bytes, sent_trackers + frame_trackers
         estimates = {c: tr.estimates() for c, tr in trackers.items()}
         net_ids, net_xy = network_tracks(estimates)
-        on_grid = ((net_xy >= area[0]) & (net_xy <= area[1])).all(axis=1)
-        ground.add(frame.ids, frame.positions, net_ids[on_grid], net_xy[on_grid])
         reference = central.estimates()
-        on_grid = ((reference.x[:, :2] >= area[0]) & (reference.x[:, :2] <= area[1])).all(axis=1)
-        ground_central.add(frame.ids, frame.positions, reference.global_ids[on_grid],
-                           reference.x[on_grid, :2])
+        for acc, ids, xy in ((ground, net_ids, net_xy),
+                             (ground_central, reference.global_ids, reference.x[:, :2])):
+            on_grid = ((xy >= area[0]) & (xy <= area[1])).all(axis=1)
+            acc.add(frame.ids, frame.positions, ids[on_grid], xy[on_grid])
         for v, (c, cam) in enumerate(cameras.items()):
             shown = np.isfinite(frame.boxes[:, v, 0])
             image[c].add(frame.ids[shown], frame.boxes[shown, v],

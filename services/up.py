@@ -147,12 +147,11 @@ class LocalMesh:
 
     def _spawn(self, name: str, args, terminal: bool = False) -> subprocess.Popen:
         if terminal:
-            return subprocess.Popen(ommatidia(*args), env=self.env, text=True)
-        if self.logs is None:
-            return subprocess.Popen(ommatidia(*args), env=self.env, stdout=subprocess.DEVNULL,
-                                    stderr=subprocess.STDOUT)
-        with open(self.log_of(name), "a") as log:  # the child keeps its own descriptor
-            return subprocess.Popen(ommatidia(*args), env=self.env, stdout=log,
+            return subprocess.Popen(ommatidia(*args), env=self.env)
+        with contextlib.ExitStack() as files:  # the child keeps its own descriptor
+            out = (subprocess.DEVNULL if self.logs is None
+                   else files.enter_context(open(self.log_of(name), "a")))
+            return subprocess.Popen(ommatidia(*args), env=self.env, stdout=out,
                                     stderr=subprocess.STDOUT)
 
     def log_of(self, name: str) -> Path:

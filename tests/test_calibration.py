@@ -166,6 +166,7 @@ def test_ground_measurements_of_the_sensor_model_are_consistent():
     from services.replay import Grid, _detections, read_wildtrack
     from sim_bridge.sensor import AppearanceModel, CameraSensor
     from sim_bridge.site import SensorModel
+    from sim_bridge.world import World
     dataset = read_wildtrack(MULTIVIEWX, Grid())
     model = SensorModel()
     noise = SensorNoise(model.box_noise_frac, model.depth_noise_rel, model.depth_noise_abs)
@@ -173,8 +174,7 @@ def test_ground_measurements_of_the_sensor_model_are_consistent():
     appearance = AppearanceModel(model, appearance_seq)
     nees = []
     for v, (c, cam) in enumerate(dataset.cameras.items()):
-        sensor = CameraSensor(c, cam, model, appearance,
-                              np.random.default_rng(sensor_seq.spawn(1)[0]))
+        sensor = CameraSensor(c, cam, model, appearance, World.sensor_rng(sensor_seq, c))
         for frame in dataset.frames:
             _, boxes, _, feats = _detections(sensor, cam, frame, v)
             meas = ground_plane_measurements(cam, boxes, feats, noise)
