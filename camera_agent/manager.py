@@ -254,9 +254,9 @@ class CameraTracker:
         if len(free_c) and len(free_l):
             dist = self._state_distance(t.x[free_l], x_c[free_c])
             s_d = lda.geometric_similarity(dist, cfg.dtm_gate_m, cfg.dtm_gate_m)
-            s_a = self._neighbour_appearance(msg, free_c, free_l)
+            s_a, seen = self._neighbour_appearance(msg, free_c, free_l)
             cost = lda.association_cost(s_d, s_a, dist < cfg.dtm_gate_m,
-                                        cfg.dtm_appearance_gate + 1e-9)
+                                        cfg.dtm_appearance_gate + 1e-9, seen)
             r, c = lda.assign(cost)
             link[free_c[c]] = free_l[r]
         lost.append(self._release_stale_ids(msg, link))
@@ -301,17 +301,20 @@ class CameraTracker:
         return np.hypot(pos, self.config.dtm_velocity_s * vel)
 
     def _neighbour_appearance(self, msg: TrackerMessage, cols: np.ndarray,
-                              rows: np.ndarray) -> np.ndarray:
+                              rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Eq. (9) between our galleries and the galleries a neighbour sent with new
-        trackers (1, i.e. no evidence, where either is missing)."""
+        trackers (1, i.e. no evidence, where either is missing), and where both were
+        there to compare (the pairs the appearance gate may refuse)."""
         t = self.tracks
         s_a = np.ones((len(rows), len(cols)))
+        sent = np.zeros(len(cols), dtype=bool)
         for c, j in enumerate(cols):
             feats = msg.appearance.get(int(msg.ids[j]))
             if feats is not None and len(feats):
+                sent[c] = True
                 s_a[:, c] = lda.appearance_similarity(
                     feats.astype(np.float32), t.gallery[rows], t.gallery_valid[rows]).min(axis=1)
-        return s_a
+        return s_a, t.gallery_valid[rows].any(axis=1)[:, None] & sent[None, :]
 
     def _announced_galleries(self, msg: TrackerMessage, rows: np.ndarray
                              ) -> tuple[np.ndarray, np.ndarray]:

@@ -20,6 +20,9 @@ Choices the dataset leaves open:
   is 0.5 s after the previous one, whatever the file numbers), so ``ANNOTATION_RATE_HZ``
   is 2 and the tracker's frame-count parameters (deaths, the report window) are scaled
   from the 4 Hz they were tuned at to keep their length in seconds.
+* Tracker: ``REPLAY_TRACKER`` (see there): the manager and the duplicate merge of
+  the simulator's defaults, made for depth cameras, fit ground positions from foot
+  points badly.
 * Communication graph: two cameras are neighbours when they see at least
   ``MIN_SHARED_GROUND_M2`` of the same ground within the annotated area (the bounding
   box of every annotated position, padded by ``AREA_PAD_M``), sampled every
@@ -70,6 +73,33 @@ UNITS_M = {"m": 1.0, "cm": 0.01}
 ANNOTATION_RATE_HZ = 2.0
 #: The rate the default TrackerConfig's frame counts were chosen at (the sites' 4 Hz).
 TUNED_RATE_HZ = 4.0
+#: The tracker of calibrated cameras without depth: the simulator's defaults
+#: (:class:`TrackerConfig`, tuned on depth cameras) but for the distributed manager and
+#: the merge of duplicates, which ground positions from foot points defeat.  Along the
+#: ray a far person's foot point is metres uncertain (R of 0.5-1 m std), and at 2 fps the
+#: velocities are as noisy, so, measured on the MultiviewX sample (network ground MOTA,
+#: seeds 0-4 / held-out seeds 5-9; 18.8 / 20.9 with the defaults):
+#:
+#: * the manager's appearance gate 1 -> 0.5 (gallery cosine distance; two views of one
+#:   person lie 0.1-0.35 apart, two people ~0.6): in a crowd the 2 m Euclidean gate holds
+#:   several people, and without the gate the Hungarian's product cost links another
+#:   person's tracker about as often as the right one.  Pairs lacking a gallery on
+#:   either side pass on geometry, as in the local association: refusing them scored
+#:   1 point higher on the sensor's detections but 40 lower on the annotated boxes
+#:   themselves (crowded boxes give no gallery, so nothing would link).  With the
+#:   merge below, 0.35 / 0.45 / 0.55 / 0.6 scored 43.4 / 44.2 / 44.7 / 34.5;
+#: * the merge of one camera's duplicates (a copy of a neighbour's tracker beside the
+#:   camera's own, kept apart by the gate) at 3 sigma, not 2, and velocities within
+#:   3 m/s, not 1; with the gate at 0.5: 45.6 / 43.4, and on the annotated boxes
+#:   82.9 -> 83.4.  The gallery test (``merge_appearance``) keeps people walking side by
+#:   side apart.
+#:
+#: Measured with the gate at 0.35 and gallery-less pairs refused: the merge's two
+#: changes alone 37.3 and 40.1, both 46.5; a 4-dof position-and-velocity Mahalanobis
+#: merge gate instead of the metric velocity bound 42.7-43.6; a wider manager gate
+#: (3, 4 m) 45.1, 26.4.
+REPLAY_TRACKER = replace(TrackerConfig(), dtm_appearance_gate=0.5, merge_gate=3.0,
+                         merge_velocity=3.0)
 #: Both datasets' images.
 IMAGE_SIZE = (1920, 1080)
 MIN_SHARED_GROUND_M2 = 4.0
@@ -333,7 +363,7 @@ def replay(dataset: Dataset, grid: Grid, seed: int = 0,
     appearance = AppearanceModel(model, appearance_seq)
     sensors = {c: CameraSensor(c, cam, model, appearance, World.sensor_rng(sensors_seq, c))
                for c, cam in cameras.items()}
-    config = config or tracker_config_at(rate_hz)
+    config = config or tracker_config_at(rate_hz, REPLAY_TRACKER)
     noise = SensorNoise(model.box_noise_frac, model.depth_noise_rel, model.depth_noise_abs)
     trackers = {c: CameraTracker(c, config, noise, model.appearance_dim) for c in cameras}
     central = CentralTracker(config, noise, model.appearance_dim)

@@ -184,6 +184,38 @@ def test_a_copy_without_gallery_claims_only_near_detections():
         assert len(t) == (1 if claimed else 2), offset  # else a new tentative tracker
 
 
+def _two_looks(gate, strip_galleries=False):
+    """a sees person 7, b person 8 walking 1 m beside (inside the manager's 2 m gate),
+    one camera each, for the two frames that confirm and first announce their trackers:
+    whether a linked b's tracker to its own (the look-up table) and a's consensus ids."""
+    cams = {"a": camera(0, 0, 0), "b": camera(0, 0, 0)}
+    trackers = make(cams, dtm_appearance_gate=gate)
+    for k in range(2):
+        for c, person, y in (("a", 7, 1.0), ("b", 8, 2.0)):
+            seen = detections(cams[c], ([person], walk([15, y], [0.5, 0], k)[None]))
+            trackers[c].observe(k, k * DT, cams[c], *seen)
+        msg = decode(encode(trackers["b"].outgoing()))
+        if strip_galleries:
+            msg = msg.model_copy(update={"appearance": {}})
+        trackers["a"].fuse([msg])
+        trackers["b"].fuse([decode(encode(trackers["a"].outgoing()))])
+    a, b = trackers["a"].tracks, trackers["b"].tracks
+    own = list(a.ids).index(trackers["a"].detection_trackers[0])
+    return a.lookup[own].get("b") == b.ids[0], set(a.global_ids.tolist())
+
+
+def test_the_manager_gate_on_appearance_refuses_another_person():
+    """Inside the 2 m gate appearance decides when it is gated (``dtm_appearance_gate``):
+    b's person looks nothing like a's, so a copies b's tracker instead of linking it to
+    its own (which would fuse two people under one id); the paper's ungated manager
+    links them; a neighbour's tracker whose gallery never came is judged on geometry
+    alone, as in the local association."""
+    linked, gids = _two_looks(0.5)
+    assert not linked and len(gids) == 2
+    assert _two_looks(1.0)[0]
+    assert _two_looks(0.5, strip_galleries=True)[0]
+
+
 def test_single_false_detection_never_becomes_a_reported_track():
     cams = {"a": camera(0, 0, 0)}
     trackers = make(cams)

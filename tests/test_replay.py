@@ -10,7 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.replay import Grid, ReplayError, read_wildtrack, replay
+from camera_agent.tracks import TrackerConfig
+from services.replay import (ANNOTATION_RATE_HZ, Grid, ReplayError, read_wildtrack, replay,
+                             tracker_config_at)
 
 from shared_data import data_root
 
@@ -57,7 +59,7 @@ def test_cli_replay_prints_the_table_and_writes_the_json(sample_replay):
     assert set(data["tracking"]["image_plane"]["per_camera"]) == set(data["cameras"])
     # what the run measures today (see the target below): far above chance, so that a
     # break in the calibration, the measurements or the graph shows
-    assert ground["mota"] > 10 and ground["idf1"] > 50 and ground["motp"] > 60
+    assert ground["mota"] > 30 and ground["idf1"] > 60 and ground["motp"] > 60
     # the centralized filter on the same detections: what the sensor model leaves to
     # track (seed 0: MOTA 76.5), apart from what the distributed manager loses
     central = data["tracking"]["ground_plane_centralized"]
@@ -65,11 +67,24 @@ def test_cli_replay_prints_the_table_and_writes_the_json(sample_replay):
     assert central["mota"] > 60 and central["idf1"] > 70
 
 
-@pytest.mark.xfail(strict=True, reason="the issue's target is not reached: the "
-                   "distributed manager makes duplicate and drifting trackers from the "
-                   "sensor model's box noise at 2 fps; ground-plane MOTA 14-27 over seeds "
-                   "0-4, where the centralized filter on the same detections scores 63-77 "
-                   "(annotated boxes as perfect detections: 82, the next test)")
+def test_the_replay_tracker_beats_the_depth_cameras_defaults():
+    """REPLAY_TRACKER's manager and merge (see there) against the simulator's defaults
+    on the same detections (seed 0: 45.6 against 21.4)."""
+    dataset = read_wildtrack(SAMPLE)
+    defaults = replay(dataset, Grid(), config=tracker_config_at(ANNOTATION_RATE_HZ,
+                                                                TrackerConfig()))
+    ours = replay(dataset, Grid())
+    assert (ours.metrics["ground_plane"]["mota"]
+            > defaults.metrics["ground_plane"]["mota"] + 15)
+    assert ours.metrics["ground_plane"]["idf1"] > defaults.metrics["ground_plane"]["idf1"]
+
+
+@pytest.mark.xfail(strict=True, reason="the issue's target is not reached: one "
+                   "person still ends up under two cameras' ids (copies of a neighbour's "
+                   "tracker that the merge does not join), and the first frame is all "
+                   "misses; ground-plane MOTA 43-51 over seeds 0-4, where the centralized "
+                   "filter on the same detections scores 63-76 (annotated boxes as "
+                   "perfect detections: 83, the next test)")
 def test_cli_replay_reaches_the_target_mota(sample_replay):
     res, path = sample_replay
     assert res.returncode == 0, res.stderr
