@@ -149,20 +149,24 @@ class CameraTracker:
         return np.where(same.any(axis=1), self.tracks.global_ids[same.argmax(axis=1)], -1)
 
     def outgoing(self) -> TrackerMessage:
-        """The message for the neighbours: confirmed trackers' predictions, this camera's
-        information (eq. 3, summed over its own measurements), look-up tables, and the
-        gallery of trackers not announced before (appearance is sent once, sec. 4.3)."""
+        """The message for the neighbours: confirmed trackers' (all trackers' with
+        ``announce_tentative``) predictions, this camera's information (eq. 3, summed
+        over its own measurements), look-up tables, and the gallery of trackers not
+        announced before (appearance is sent once, sec. 4.3).  A tentative tracker's
+        gallery goes with every message until it is confirmed: a neighbour keeps no
+        tentative tracker it could not link, and the copy it makes once ours is
+        confirmed needs the gallery."""
         t = self.tracks
-        idx = np.flatnonzero(t.confirmed)
+        idx = np.arange(len(t)) if self.config.announce_tentative else np.flatnonzero(t.confirmed)
         u, U = sum_information(self._own.owners, self._own.u, self._own.U, len(t))
         new = idx[~t.appearance_sent[idx] & t.gallery_valid[idx].any(axis=1)]
         appearance = {int(t.ids[k]): t.gallery[k][t.gallery_valid[k]] for k in new}
-        t.appearance_sent[new] = True
+        t.appearance_sent[new[t.confirmed[new]]] = True
         return TrackerMessage(
             sender=self.camera_id, frame=t.frame, stamp=float(t.time or 0.0),
             ids=t.ids[idx], global_ids=t.global_ids[idx], births=t.births[idx],
             predictions=t.x[idx], info_vectors=u[idx], info_matrices=U[idx],
-            misses=t.misses[idx],
+            misses=t.misses[idx], confirmed=t.confirmed[idx],
             lookup={int(t.ids[k]): dict(t.lookup[k]) for k in idx},
             appearance=appearance)
 
@@ -260,10 +264,10 @@ class CameraTracker:
             r, c = lda.assign(cost)
             link[free_c[c]] = free_l[r]
         lost.append(self._release_stale_ids(msg, link))
-        # 3. Births from neighbours' trackers that match none of ours.
+        # 3. Births from neighbours' confirmed trackers that match none of ours.
         speed = np.linalg.norm(x_c[:, 5:7], axis=1)
-        born = np.flatnonzero((link < 0) & (msg.misses <= cfg.neighbour_birth_misses)
-                              & (speed <= cfg.max_speed))
+        born = np.flatnonzero((link < 0) & msg.confirmed & (speed <= cfg.max_speed)
+                              & (msg.misses <= cfg.neighbour_birth_misses))
         if len(born):
             link[born] = self._birth_from_neighbour(msg, born)
         return link

@@ -39,7 +39,7 @@ class TrackerConfig:
     lda_gate: float = 5.0             # tau_dLDA, Mahalanobis distance in std units
     lda_alpha: float = 5.0            # alpha of eq. (6)
     lda_appearance_gate: float = 0.55  # tau_aLDA (paper)
-    lda_geometric_only_gate: float = 3.0  # second pass without appearance (occlusions)
+    lda_geometric_only_gate: float = 3.0  # second pass without appearance (occlusions); 0: none
     lda_max_distance_m: float = 4.0   # metres; bounds the gate of very uncertain trackers
     dtm_gate_m: float = 2.0           # tau_dDTM, metres (paper)
     dtm_velocity_s: float = 1.0       # velocity weight of the manager's distance (s)
@@ -60,6 +60,13 @@ class TrackerConfig:
     merge_gate: float = 2.0           # confirmed trackers closer than this (Mahalanobis,
     merge_velocity: float = 1.0       # std units), moving alike (m/s) and looking alike
     merge_appearance: float = 0.4     # (gallery cosine distance) are one person
+    #: Messages carry tentative trackers too, and a tentative tracker linked to a
+    #: neighbour's (the same person detected by two cameras) is confirmed at once, as
+    #: two cameras' detections confirm a tracker of the centralized filter in one frame;
+    #: a neighbour's tentative tracker that matches none of ours is not copied.  Off,
+    #: as in the paper, trackers confirm on their own detections only (see
+    #: ``services.replay.REPLAY_TRACKER`` for where it is on).
+    announce_tentative: bool = False
 
 
 #: A tracker set's local ids start at LIFE_ID_BLOCK per frame of the first frame it

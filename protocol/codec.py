@@ -33,6 +33,7 @@ key    field                       encoding
 ``u``  info_vectors                bin, nu x <f4, the entries named in um, row by row
 ``U``  info_matrices               bin, nU x <f4, the entries named in Um, row by row
 ``m``  misses                      bin, n x <i4
+``c``  confirmed                   bin, n x |b1 (bytes 0 or 1)
 ``lc`` lookup cameras              array of c distinct str, each used by an entry
 ``lo`` lookup owners               bin, e x <i4, row of the owning tracker in ids
 ``li`` lookup camera indices       bin, e x <i2, index into lc
@@ -80,6 +81,7 @@ _LAYOUT = Layout(
     Blob("b", "births"),
     Blob("p", "predictions"),
     Blob("m", "misses"),
+    Blob("c", "confirmed"),
     extra={
         "ui": "info rows",
         "um": "info_vectors mask",
@@ -152,6 +154,7 @@ def as_json_bytes(msg: TrackerMessage) -> bytes:
         "u": msg.info_vectors.tolist(),
         "U": upper_triangle(msg.info_matrices).tolist(),
         "m": msg.misses.tolist(),
+        "c": msg.confirmed.tolist(),
         "l": {str(key): table for key, table in msg.lookup.items()},
         "a": {str(key): features.tolist() for key, features in msg.appearance.items()},
     }

@@ -27,12 +27,13 @@ from pydantic import (
 )
 from pydantic_core import core_schema
 
-SCHEMA_VERSION = 5
+SCHEMA_VERSION = 6
 """Version of the wire format; bump it whenever a field changes meaning or layout.
 (2: look-up tables travel as columns, and every message names its kind.  3: tracker
 messages send u and U only for the rows that carry information.  4: estimates say which
 trackers the agent measured itself.  5: sensor frames carry the logo classifier's
-output, estimates the classifying agents' beliefs.)"""
+output, estimates the classifying agents' beliefs.  6: tracker messages say which
+trackers are confirmed.)"""
 
 SYMMETRY_RTOL = 1e-5
 """Allowed asymmetry of a symmetric matrix field, relative to its largest entry.

@@ -67,6 +67,11 @@ class TrackerMessage(WireModel):
     travels on the wire)."""
     misses: Annotated[np.ndarray, Array(np.int32, ("n",), non_negative=True)]
     """(n,) int32: frames since the tracker last had a measurement (own or fused)."""
+    confirmed: Annotated[np.ndarray, Array(np.bool_, ("n",))]
+    """(n,) bool: the tracker is confirmed.  A sender that announces tentative trackers
+    (:attr:`camera_agent.tracks.TrackerConfig.announce_tentative`) lets a neighbour's
+    detection of the same person confirm them; a receiver links them but never copies
+    them."""
     lookup: dict[int, dict[str, int]] = {}
     """Local id -> {camera id: that camera's local id for the same person}, the DTM
     look-up table (sec. 4.3).  Empty tables are dropped on construction (the wire has

@@ -20,9 +20,9 @@ Choices the dataset leaves open:
   is 0.5 s after the previous one, whatever the file numbers), so ``ANNOTATION_RATE_HZ``
   is 2 and the tracker's frame-count parameters (deaths, the report window) are scaled
   from the 4 Hz they were tuned at to keep their length in seconds.
-* Tracker: ``REPLAY_TRACKER`` (see there): the manager and the duplicate merge of
-  the simulator's defaults, made for depth cameras, fit ground positions from foot
-  points badly.
+* Tracker: ``REPLAY_TRACKER`` (see there): the simulator's defaults, made for depth
+  cameras, with the appearance gates, the duplicate merge and the first frame set for
+  ground positions from foot points.
 * Communication graph: two cameras are neighbours when they see at least
   ``MIN_SHARED_GROUND_M2`` of the same ground within the annotated area (the bounding
   box of every annotated position, padded by ``AREA_PAD_M``), sampled every
@@ -74,32 +74,37 @@ ANNOTATION_RATE_HZ = 2.0
 #: The rate the default TrackerConfig's frame counts were chosen at (the sites' 4 Hz).
 TUNED_RATE_HZ = 4.0
 #: The tracker of calibrated cameras without depth: the simulator's defaults
-#: (:class:`TrackerConfig`, tuned on depth cameras) but for the distributed manager and
-#: the merge of duplicates, which ground positions from foot points defeat.  Along the
-#: ray a far person's foot point is metres uncertain (R of 0.5-1 m std), and at 2 fps the
-#: velocities are as noisy, so, measured on the MultiviewX sample (network ground MOTA,
-#: seeds 0-4 / held-out seeds 5-9; 18.8 / 20.9 with the defaults):
+#: (:class:`TrackerConfig`, tuned on depth cameras) but for the association's appearance
+#: gates, the merge of duplicates and the first frame, which ground positions from foot
+#: points defeat.  Along the ray a far person's foot point is metres uncertain (R of
+#: 0.5-1 m std) and at 2 fps the velocities are as noisy, so in a crowd geometry alone
+#: cannot tell people apart and appearance has to.  The synthetic re-ID features put two
+#: views of one person 0.1-0.35 apart (gallery cosine distance), two people ~0.6.
+#: Measured on the MultiviewX sample, network ground MOTA over seeds 0-9 (centralized in
+#: brackets); this config 64.8 (80.9), the defaults 19.9 (66.7).  Each change undone
+#: alone, the rest kept:
 #:
-#: * the manager's appearance gate 1 -> 0.5 (gallery cosine distance; two views of one
-#:   person lie 0.1-0.35 apart, two people ~0.6): in a crowd the 2 m Euclidean gate holds
-#:   several people, and without the gate the Hungarian's product cost links another
-#:   person's tracker about as often as the right one.  Pairs lacking a gallery on
-#:   either side pass on geometry, as in the local association: refusing them scored
-#:   1 point higher on the sensor's detections but 40 lower on the annotated boxes
-#:   themselves (crowded boxes give no gallery, so nothing would link).  With the
-#:   merge below, 0.35 / 0.45 / 0.55 / 0.6 scored 43.4 / 44.2 / 44.7 / 34.5;
+#: * local association's appearance gate 0.4, not the paper's 0.55 (too near the
+#:   distance between two people): 0.55 gives 51.2 (65.9); 0.3 and 0.5 were worse too;
+#: * no geometric-only second pass (``lda_geometric_only_gate`` 0; 3 sigma: 54.8 (75.6)):
+#:   it lets a tracker take a detection its gallery refused, which with metre-wide
+#:   gates is another person as often as an occluded view of its own;
+#: * the manager's appearance gate 0.5 (1, the paper's, none: 54.7; 0.4: 66.2, 0.6:
+#:   57.3): the 2 m gate holds several people, and the Hungarian's product cost alone
+#:   links another person's tracker about as often as the right one.  Pairs lacking a
+#:   gallery on either side pass on geometry, as in the local association (refusing
+#:   them, measured with an older config, cost the annotated boxes 40 points: crowded
+#:   boxes give no gallery, so nothing would link);
 #: * the merge of one camera's duplicates (a copy of a neighbour's tracker beside the
-#:   camera's own, kept apart by the gate) at 3 sigma, not 2, and velocities within
-#:   3 m/s, not 1; with the gate at 0.5: 45.6 / 43.4, and on the annotated boxes
-#:   82.9 -> 83.4.  The gallery test (``merge_appearance``) keeps people walking side by
-#:   side apart.
+#:   camera's own, kept apart by the gates) at 3 sigma and 3 m/s, not 2 sigma and 1 m/s:
+#:   58.0 (2 sigma alone: 63.2);
+#: * ``announce_tentative``: two cameras' detections confirm a tracker at the first
+#:   frame, which was all misses (44 of the sample's 434 positions): 55.7 without.
 #:
-#: Measured with the gate at 0.35 and gallery-less pairs refused: the merge's two
-#: changes alone 37.3 and 40.1, both 46.5; a 4-dof position-and-velocity Mahalanobis
-#: merge gate instead of the metric velocity bound 42.7-43.6; a wider manager gate
-#: (3, 4 m) 45.1, 26.4.
+#: The annotated boxes as perfect detections: 82.9 with the defaults, 89.2 with this.
 REPLAY_TRACKER = replace(TrackerConfig(), dtm_appearance_gate=0.5, merge_gate=3.0,
-                         merge_velocity=3.0)
+                         merge_velocity=3.0, lda_appearance_gate=0.4,
+                         lda_geometric_only_gate=0.0, announce_tentative=True)
 #: Both datasets' images.
 IMAGE_SIZE = (1920, 1080)
 MIN_SHARED_GROUND_M2 = 4.0

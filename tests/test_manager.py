@@ -216,6 +216,51 @@ def test_the_manager_gate_on_appearance_refuses_another_person():
     assert _two_looks(0.5, strip_galleries=True)[0]
 
 
+def test_announced_tentative_trackers_confirm_each_other_at_the_first_frame():
+    """``announce_tentative``: two cameras detecting one person at the first frame link
+    their tentative trackers and both report the person under one id at once (as the
+    centralized filter would); without it nothing is reported before the second
+    detection.  A false detection one camera alone makes is sent but never copied."""
+    cams = {"a": camera(0, 0, 0), "b": camera(30, 0, 180)}
+    graph = {"a": ["b"], "b": ["a"]}
+    for announce in (True, False):
+        trackers = make(cams, announce_tentative=announce)
+        for c, tr in trackers.items():
+            ids, xy = [7], walk([15, 1], [0.5, 0], 0)[None]
+            if c == "a":  # and a false positive, far from anyone, only a sees
+                ids, xy = [7, 9], np.vstack([xy, [[12.0, -6.0]]])
+            tr.observe(0, 0.0, cams[c], *detections(cams[c], (ids, xy)))
+        sent = {c: tr.outgoing() for c, tr in trackers.items()}
+        assert len(sent["a"]) == (2 if announce else 0)
+        if announce:
+            assert not sent["a"].confirmed.any()
+        for c, tr in trackers.items():
+            tr.fuse([decode(encode(sent[n])) for n in graph[c]])
+        ea, eb = trackers["a"].estimates(), trackers["b"].estimates()
+        if not announce:
+            assert len(ea.ids) == len(eb.ids) == 0
+            continue
+        assert len(ea.ids) == len(eb.ids) == 1
+        assert ea.global_ids[0] == eb.global_ids[0]
+        assert len(trackers["b"].tracks) == 1  # a's lone tentative tracker: not copied
+        np.testing.assert_allclose(eb.x[0, :2], [15, 1], atol=0.3)
+
+
+def test_a_tentative_trackers_gallery_goes_with_every_message_until_it_is_confirmed():
+    """Neighbours keep no tentative tracker they could not link, so the gallery sent
+    while it was tentative is lost to them: it goes again once it is confirmed (then
+    once, sec. 4.3)."""
+    cams = {"a": camera(0, 0, 0)}
+    tr = make(cams, announce_tentative=True)["a"]
+    announced = []
+    for k in range(3):
+        tr.observe(k, k * DT, cams["a"], *detections(cams["a"], ([5], walk([20, 0], [0.3, 0], k)[None])))
+        msg = tr.outgoing()
+        announced.append((bool(msg.confirmed[0]), bool(msg.appearance)))
+        tr.fuse([])
+    assert announced == [(False, True), (True, True), (True, False)]
+
+
 def test_single_false_detection_never_becomes_a_reported_track():
     cams = {"a": camera(0, 0, 0)}
     trackers = make(cams)

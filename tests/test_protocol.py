@@ -46,6 +46,7 @@ def make_message(
         info_vectors=rng.normal(size=(n, STATE_DIM)),
         info_matrices=info_matrices,
         misses=rng.integers(0, 30, size=n),
+        confirmed=rng.random(n) < 0.8,
     )
     if lookup:
         fields["lookup"] = {int(i): {"cam0": int(i) + 1, "drone1": int(i) + 2} for i in ids[::2]}
@@ -96,6 +97,7 @@ def test_round_trip_is_exact_after_float32_cast():
         ("info_vectors", np.float32),
         ("info_matrices", np.float32),
         ("misses", np.int32),
+        ("confirmed", np.bool_),
     ]:
         assert getattr(back, name).dtype == dtype
         np.testing.assert_array_equal(getattr(back, name), getattr(msg, name))
@@ -218,7 +220,7 @@ def _bad_matrices():
         ({"frame": 1.5}, "frame: expected an integer"),
         ({"stamp": float("nan")}, "stamp: expected a finite number"),
         ({"sender": ""}, "non-empty string"),
-        ({"schema_version": 1}, r"unsupported schema version 1 \(this build speaks 5\)"),
+        ({"schema_version": 1}, r"unsupported schema version 1 \(this build speaks 6\)"),
     ],
 )
 def test_construction_rejects_invalid_fields(change, match):
@@ -251,7 +253,7 @@ def test_wrong_version_is_rejected_first():
     wire["v"] = 1
     del wire["p"]  # the version must be reported, not the missing field
     del wire["k"]  # nor the missing kind, which version 1 did not have
-    with pytest.raises(ProtocolError, match=r"^unsupported schema version 1 \(this build speaks 5\)$"):
+    with pytest.raises(ProtocolError, match=r"^unsupported schema version 1 \(this build speaks 6\)$"):
         decode(pack(wire))
 
 
@@ -322,6 +324,8 @@ def test_unknown_key_is_rejected():
         ("um", b"\x7f\x7f", r"info_vectors mask.*expected 3 bytes"),
         ("Um", b"\x00" * 12, r"info_matrices.*expected \d+ bytes"),
         ("m", b"\x00" * 4, "misses.*expected 12 bytes"),
+        ("c", b"\x01" * 2, "confirmed.*expected 3 bytes"),
+        ("c", b"\x01\x02\x00", "confirmed: booleans must be bytes 0 or 1"),
         ("lc", b"cam0", "lookup cameras.*expected list"),
         ("lc", ["cam0", 7], "lookup cameras.*expected a list of strings"),
         ("lo", b"\x00" * 3, "lookup owners.*not a whole number"),
@@ -502,7 +506,8 @@ def test_msgpack_is_at_least_three_times_smaller_than_json():
     msg = make_message(n, appearance_dim=None)
     packed, as_json = len(encode(msg)), len(as_json_bytes(msg))
     per_tracker_packed = (packed - len(encode(TrackerMessage.empty("cam3", 1234, 41.125)))) / n
-    # 3 x 8 (ids) + 7 x 4 x 2 (prediction, u) + 28 x 4 (U) + 4 (misses) = 196 bytes,
+    # 3 x 8 (ids) + 7 x 4 x 2 (prediction, u) + 28 x 4 (U) + 4 (misses) + 1
+    # (confirmed) = 197 bytes,
     # plus 9 (its row in ui and its masks in um, Um: every entry is set) and the look-up
     # table of every other tracker.
     assert 205 <= per_tracker_packed < 249
@@ -516,9 +521,9 @@ def test_columnar_lookup_keeps_msgpack_three_times_smaller_than_json():
     packed, as_json = len(encode(msg)), len(as_json_bytes(msg))
     assert json.loads(as_json_bytes(msg))["l"][str(msg.ids[0])] == msg.lookup[int(msg.ids[0])]
     per_tracker = (packed - len(encode(TrackerMessage.empty("cam3", 1234, 41.125)))) / 15
-    # 196 bytes of filter state, 4 + 1 + 4 of ui, um, Um, 3 x (4 + 2 + 8) of look-up
+    # 197 bytes of filter state, 4 + 1 + 4 of ui, um, Um, 3 x (4 + 2 + 8) of look-up
     # columns, and the camera list.
-    assert 247 <= per_tracker < 249
+    assert 248 <= per_tracker < 250
     assert 3 * packed <= as_json, (packed, as_json)
 
 
