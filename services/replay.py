@@ -81,8 +81,8 @@ TUNED_RATE_HZ = 4.0
 #: cannot tell people apart and appearance has to.  The synthetic re-ID features put two
 #: views of one person 0.1-0.35 apart (gallery cosine distance), two people ~0.6.
 #: Measured on the MultiviewX sample, network ground MOTA over seeds 0-9 (centralized in
-#: brackets); this config 64.8 (80.9), the defaults 19.9 (66.7).  Each change undone
-#: alone, the rest kept:
+#: brackets); this config 68.7 (83.5), the defaults 19.9 (66.7).  Each change undone
+#: alone, the rest kept (measured from 64.8 (80.9), before the last one):
 #:
 #: * local association's appearance gate 0.4, not the paper's 0.55 (too near the
 #:   distance between two people): 0.55 gives 51.2 (65.9); 0.3 and 0.5 were worse too;
@@ -99,12 +99,18 @@ TUNED_RATE_HZ = 4.0
 #:   camera's own, kept apart by the gates) at 3 sigma and 3 m/s, not 2 sigma and 1 m/s:
 #:   58.0 (2 sigma alone: 63.2);
 #: * ``announce_tentative``: two cameras' detections confirm a tracker at the first
-#:   frame, which was all misses (44 of the sample's 434 positions): 55.7 without.
+#:   frame, which was all misses (44 of the sample's 434 positions): 55.7 without;
+#: * trackers reported (and counted as measured by a camera) for 0.5 s after their last
+#:   detection, not 2 s (``report_max_misses`` 2 at the tuned 4 Hz, 1 frame at 2 fps):
+#:   64.8 (80.9) with 2 s, 66.8 with 1 s.  A duplicate the merge has not joined yet is then
+#:   reported only by the camera that feeds it, and at metre-wide R a coasting tracker
+#:   soon lies over the 1 m gate from its person (as on a real video, VIDEO_TRACKER).
 #:
-#: The annotated boxes as perfect detections: 82.9 with the defaults, 89.2 with this.
+#: The annotated boxes as perfect detections: 82.9 with the defaults, 90.3 with this.
 REPLAY_TRACKER = replace(TrackerConfig(), dtm_appearance_gate=0.5, merge_gate=3.0,
                          merge_velocity=3.0, lda_appearance_gate=0.4,
-                         lda_geometric_only_gate=0.0, announce_tentative=True)
+                         lda_geometric_only_gate=0.0, announce_tentative=True,
+                         report_max_misses=2)
 #: Both datasets' images.
 IMAGE_SIZE = (1920, 1080)
 MIN_SHARED_GROUND_M2 = 4.0
