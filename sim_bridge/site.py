@@ -356,7 +356,7 @@ class Site(_Strict):
     pedestrians: PedestrianSpec = PedestrianSpec(count=0)
     sensor: SensorModel = SensorModel()
     mesh: MeshSpec = MeshSpec()
-    tracker: dict[str, float] = Field(
+    tracker: dict[str, bool | float] = Field(
         default_factory=dict, description="overrides of camera_agent.tracks.TrackerConfig "
                                           "(gates, lifecycle rules), by field name")
     # Validated even when the table is absent, so a drone placed outside the default
@@ -500,6 +500,9 @@ class Site(_Strict):
         for key, value in values.items():
             if key not in known:
                 raise ValueError(f"unknown tracker setting '{key}' (known: {', '.join(known)})")
+            if (known[key] == "bool") != isinstance(value, bool):
+                expected = "true or false" if known[key] == "bool" else "a number"
+                raise ValueError(f"tracker setting '{key}' must be {expected}, got {value!r}")
             if value < 0:
                 raise ValueError(f"tracker setting '{key}' must be >= 0, got {value}")
         return values

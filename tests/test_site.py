@@ -93,6 +93,9 @@ def test_relative_base_and_trajectory_file(tmp_path):
     ('[tracker]\nmax_mises = 3\n', "tracker", "unknown tracker setting 'max_mises'"),
     ('[sensor]\nbox_noise_frac = 0\n', "sensor.box_noise_frac", "greater than 0"),
     ('[tracker]\nmax_misses = -3\n', "tracker", "must be >= 0"),
+    ('[tracker]\nannounce_tentative = 1\n', "tracker",
+     "'announce_tentative' must be true or false, got 1"),
+    ('[tracker]\nmax_misses = true\n', "tracker", "'max_misses' must be a number, got True"),
     ('[[drones]]\nid = "c50"\nstart = [0, 0, 10]\n[[drones]]\nid = "c60200"\nstart = [0, 0, 10]\n',
      "drones", "hash alike"),
 ])
@@ -151,10 +154,11 @@ count = 2
 
 
 def test_tracker_overrides(tmp_path):
-    path = write(tmp_path, "t.toml", 'base = "street"\n[tracker]\nmax_misses = 12\nlda_gate = 4.5\n')
+    path = write(tmp_path, "t.toml", 'base = "street"\n[tracker]\nmax_misses = 12\nlda_gate = 4.5\n'
+                 'announce_tentative = true\n')
     cfg = load_site(path).tracker_config()
     assert cfg.max_misses == 12 and isinstance(cfg.max_misses, int)
-    assert cfg.lda_gate == 4.5
+    assert cfg.lda_gate == 4.5 and cfg.announce_tentative is True
     assert load_site("street").tracker_config().max_misses == 30
 
 
