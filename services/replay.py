@@ -81,8 +81,8 @@ TUNED_RATE_HZ = 4.0
 #: cannot tell people apart and appearance has to.  The synthetic re-ID features put two
 #: views of one person 0.1-0.35 apart (gallery cosine distance), two people ~0.6.
 #: Measured on the MultiviewX sample, network ground MOTA over seeds 0-9 (centralized in
-#: brackets); this config 68.7 (83.5), the defaults 19.9 (66.7).  Each change undone
-#: alone, the rest kept (measured from 64.8 (80.9), before the last one):
+#: brackets); this config 74.6 (83.5), the defaults 19.9 (66.7).  Each change undone
+#: alone, the rest kept (measured from 64.8 (80.9), before the last two):
 #:
 #: * local association's appearance gate 0.4, not the paper's 0.55 (too near the
 #:   distance between two people): 0.55 gives 51.2 (65.9); 0.3 and 0.5 were worse too;
@@ -104,13 +104,21 @@ TUNED_RATE_HZ = 4.0
 #:   detection, not 2 s (``report_max_misses`` 2 at the tuned 4 Hz, 1 frame at 2 fps):
 #:   64.8 (80.9) with 2 s, 66.8 with 1 s.  A duplicate the merge has not joined yet is then
 #:   reported only by the camera that feeds it, and at metre-wide R a coasting tracker
-#:   soon lies over the 1 m gate from its person (as on a real video, VIDEO_TRACKER).
+#:   soon lies over the 1 m gate from its person (as on a real video, VIDEO_TRACKER);
+#: * a look-up link is re-examined once its two trackers' estimates (position, and
+#:   velocity times 1 s) differ by 0.5 m, not 3 m (``link_break_m``): a wrong link made
+#:   in the crowd otherwise holds while the two people stay within 3 m of each other,
+#:   pulling their estimates together and passing ids; broken, the appearance-gated
+#:   manager re-links the right pair the same frame.  The same distance lets a tracker
+#:   that holds a neighbour's id unlinked give it up sooner (``_release_stale_ids``;
+#:   that part alone: 72.4, the links alone 74.3).  3 / 2 / 1 / 0.5 / 0.25 m: 68.7 /
+#:   71.2 / 73.8 / 74.6 / 75.3; the annotated boxes 90.3 -> 88.5.
 #:
-#: The annotated boxes as perfect detections: 82.9 with the defaults, 90.3 with this.
+#: The annotated boxes as perfect detections: 82.9 with the defaults, 88.5 with this.
 REPLAY_TRACKER = replace(TrackerConfig(), dtm_appearance_gate=0.5, merge_gate=3.0,
                          merge_velocity=3.0, lda_appearance_gate=0.4,
                          lda_geometric_only_gate=0.0, announce_tentative=True,
-                         report_max_misses=2)
+                         report_max_misses=2, link_break_m=0.5)
 #: Both datasets' images.
 IMAGE_SIZE = (1920, 1080)
 MIN_SHARED_GROUND_M2 = 4.0
