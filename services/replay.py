@@ -74,15 +74,17 @@ ANNOTATION_RATE_HZ = 2.0
 #: The rate the default TrackerConfig's frame counts were chosen at (the sites' 4 Hz).
 TUNED_RATE_HZ = 4.0
 #: The tracker of calibrated cameras without depth: the simulator's defaults
-#: (:class:`TrackerConfig`, tuned on depth cameras) but for the association's appearance
-#: gates, the merge of duplicates and the first frame, which ground positions from foot
-#: points defeat.  Along the ray a far person's foot point is metres uncertain (R of
+#: (:class:`TrackerConfig`, tuned on depth cameras) but for the association's gates,
+#: the merge of duplicates, the first frame, the report window and the manager's links,
+#: which ground positions from foot points defeat.  Along the ray a far person's foot point is metres uncertain (R of
 #: 0.5-1 m std) and at 2 fps the velocities are as noisy, so in a crowd geometry alone
 #: cannot tell people apart and appearance has to.  The synthetic re-ID features put two
 #: views of one person 0.1-0.35 apart (gallery cosine distance), two people ~0.6.
 #: Measured on the MultiviewX sample, network ground MOTA over seeds 0-9 (centralized in
-#: brackets); this config 74.6 (83.5), the defaults 19.9 (66.7).  Each change undone
-#: alone, the rest kept (measured from 64.8 (80.9), before the last two):
+#: brackets); this config 76.9 (83.5), the defaults 19.9 (66.7).  Chosen on those same
+#: seeds of the one 10-frame sample, so they may fit it (the full WILDTRACK release is
+#: not here to check).  Each change undone alone, the rest kept (measured from 64.8
+#: (80.9), before the last three):
 #:
 #: * local association's appearance gate 0.4, not the paper's 0.55 (too near the
 #:   distance between two people): 0.55 gives 51.2 (65.9); 0.3 and 0.5 were worse too;
@@ -90,8 +92,8 @@ TUNED_RATE_HZ = 4.0
 #:   it lets a tracker take a detection its gallery refused, which with metre-wide
 #:   gates is another person as often as an occluded view of its own;
 #: * the manager's appearance gate 0.5 (1, the paper's, none: 54.7; 0.4: 66.2, 0.6:
-#:   57.3): the 2 m gate holds several people, and the Hungarian's product cost alone
-#:   links another person's tracker about as often as the right one.  Pairs lacking a
+#:   57.3): the paper's 2 m gate holds several people, and the Hungarian's product cost
+#:   alone links another person's tracker about as often as the right one.  Pairs lacking a
 #:   gallery on either side pass on geometry, as in the local association (refusing
 #:   them, measured with an older config, cost the annotated boxes 40 points: crowded
 #:   boxes give no gallery, so nothing would link);
@@ -102,8 +104,8 @@ TUNED_RATE_HZ = 4.0
 #:   frame, which was all misses (44 of the sample's 434 positions): 55.7 without;
 #: * trackers reported (and counted as measured by a camera) for 0.5 s after their last
 #:   detection, not 2 s (``report_max_misses`` 2 at the tuned 4 Hz, 1 frame at 2 fps):
-#:   64.8 (80.9) with 2 s, 66.8 with 1 s.  A duplicate the merge has not joined yet is then
-#:   reported only by the camera that feeds it, and at metre-wide R a coasting tracker
+#:   64.8 (80.9) with 2 s, 66.8 with 1 s.  A duplicate the merge has not joined yet is
+#:   then reported only by the camera that feeds it, and at metre-wide R a coasting tracker
 #:   soon lies over the 1 m gate from its person (as on a real video, VIDEO_TRACKER);
 #: * a look-up link is re-examined once its two trackers' estimates (position, and
 #:   velocity times 1 s) differ by 0.5 m, not 3 m (``link_break_m``): a wrong link made
@@ -112,13 +114,18 @@ TUNED_RATE_HZ = 4.0
 #:   manager re-links the right pair the same frame.  The same distance lets a tracker
 #:   that holds a neighbour's id unlinked give it up sooner (``_release_stale_ids``;
 #:   that part alone: 72.4, the links alone 74.3).  3 / 2 / 1 / 0.5 / 0.25 m: 68.7 /
-#:   71.2 / 73.8 / 74.6 / 75.3; the annotated boxes 90.3 -> 88.5.
+#:   71.2 / 73.8 / 74.6 / 75.3; the annotated boxes 90.3 -> 88.5;
+#: * then the manager's gate 1.5 m, not the paper's 2 m (``dtm_gate_m``; also the reach
+#:   of a gallery-less copy in the local association): with appearance deciding among
+#:   the people inside it and links re-examined every frame, a tighter gate keeps a
+#:   person's two trackers from pairing with a neighbour's estimate of someone else.
+#:   2 / 1.5 / 1.25 / 1 m: 74.6 / 76.9 / 76.0 / 72.6; the annotated boxes 88.5 -> 89.2.
 #:
-#: The annotated boxes as perfect detections: 82.9 with the defaults, 88.5 with this.
+#: The annotated boxes as perfect detections: 82.9 with the defaults, 89.2 with this.
 REPLAY_TRACKER = replace(TrackerConfig(), dtm_appearance_gate=0.5, merge_gate=3.0,
                          merge_velocity=3.0, lda_appearance_gate=0.4,
                          lda_geometric_only_gate=0.0, announce_tentative=True,
-                         report_max_misses=2, link_break_m=0.5)
+                         report_max_misses=2, link_break_m=0.5, dtm_gate_m=1.5)
 #: Both datasets' images.
 IMAGE_SIZE = (1920, 1080)
 MIN_SHARED_GROUND_M2 = 4.0

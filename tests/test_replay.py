@@ -59,7 +59,7 @@ def test_cli_replay_prints_the_table_and_writes_the_json(sample_replay):
     assert set(data["tracking"]["image_plane"]["per_camera"]) == set(data["cameras"])
     # what the run measures today (see the target below): far above chance, so that a
     # break in the calibration, the measurements or the graph shows
-    assert ground["mota"] > 65 and ground["idf1"] > 78 and ground["motp"] > 60
+    assert ground["mota"] > 68 and ground["idf1"] > 80 and ground["motp"] > 60
     # the centralized filter on the same detections: what the sensor model leaves to
     # track (seed 0: MOTA 86.4), apart from what the distributed manager loses
     central = data["tracking"]["ground_plane_centralized"]
@@ -69,7 +69,7 @@ def test_cli_replay_prints_the_table_and_writes_the_json(sample_replay):
 
 def test_the_replay_tracker_beats_the_depth_cameras_defaults():
     """REPLAY_TRACKER (see there) against the simulator's defaults on the same
-    detections (seed 0: 75.3 against 21.4)."""
+    detections (seed 0: 75.6 against 21.4)."""
     dataset = read_wildtrack(SAMPLE)
     defaults = replay(dataset, Grid(), config=tracker_config_at(ANNOTATION_RATE_HZ,
                                                                 TrackerConfig()))
@@ -82,9 +82,9 @@ def test_the_replay_tracker_beats_the_depth_cameras_defaults():
 @pytest.mark.xfail(strict=True, reason="the issue's target is not reached: the "
                    "network reports one person under two ids where a camera's copy of a "
                    "neighbour's tracker and its own are not merged, and trackers swap "
-                   "people in the crowd; ground-plane MOTA 72-81 over seeds 0-4, where the "
+                   "people in the crowd; ground-plane MOTA 74-80 over seeds 0-9, where the "
                    "centralized filter on the same detections scores 79-87 (annotated "
-                   "boxes as perfect detections: 88, the next test)")
+                   "boxes as perfect detections: 89, the next test)")
 def test_cli_replay_reaches_the_target_mota(sample_replay):
     res, path = sample_replay
     assert res.returncode == 0, res.stderr
@@ -94,7 +94,7 @@ def test_cli_replay_reaches_the_target_mota(sample_replay):
 def test_cli_replay_of_perfect_detections_reaches_the_target_mota(tmp_path):
     """The annotated boxes as the detector (every box, exact, clean features): what the
     calibration, the ground-plane measurements and the distributed tracker do without
-    the sensor model's misses and noise (MOTA 88.5, IDF1 92.6)."""
+    the sensor model's misses and noise (MOTA 89.2, IDF1 92.9)."""
     res = _ommatidia("replay", str(SAMPLE), "--detector", "annotations", "--json",
                      str(tmp_path / "m.json"), "--quiet", cwd=tmp_path)
     assert res.returncode == 0, res.stderr
