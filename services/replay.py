@@ -76,9 +76,9 @@ TUNED_RATE_HZ = 4.0
 #: The tracker of calibrated cameras without depth: the simulator's defaults
 #: (:class:`TrackerConfig`, tuned on depth cameras) but for the association's gates,
 #: the merge of duplicates, the first frame, the report window and the manager's links,
-#: which ground positions from foot points defeat.  Along the ray a far person's foot point is metres uncertain (R of
-#: 0.5-1 m std) and at 2 fps the velocities are as noisy, so in a crowd geometry alone
-#: cannot tell people apart and appearance has to.  The synthetic re-ID features put two
+#: which ground positions from foot points defeat.  Along the ray a far person's foot
+#: point is metres uncertain (R of 0.5-1 m std) and at 2 fps the velocities are as
+#: noisy, so in a crowd geometry alone cannot tell people apart and appearance has to.  The synthetic re-ID features put two
 #: views of one person 0.1-0.35 apart (gallery cosine distance), two people ~0.6.
 #: Measured on the MultiviewX sample, network ground MOTA over seeds 0-9 (centralized in
 #: brackets); this config 76.9 (83.5), the defaults 19.9 (66.7).  Chosen on those same
