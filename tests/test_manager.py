@@ -254,7 +254,8 @@ def test_a_tentative_trackers_gallery_goes_with_every_message_until_it_is_confir
     tr = make(cams, announce_tentative=True)["a"]
     announced = []
     for k in range(3):
-        tr.observe(k, k * DT, cams["a"], *detections(cams["a"], ([5], walk([20, 0], [0.3, 0], k)[None])))
+        seen = detections(cams["a"], ([5], walk([20, 0], [0.3, 0], k)[None]))
+        tr.observe(k, k * DT, cams["a"], *seen)
         msg = tr.outgoing()
         announced.append((bool(msg.confirmed[0]), bool(msg.appearance)))
         tr.fuse([])
