@@ -496,12 +496,14 @@ class Site(_Strict):
     @field_validator("tracker")
     @classmethod
     def _tracker_fields(cls, values):
-        known = {f.name: f.type for f in dataclasses.fields(TrackerConfig)}
+        defaults = TrackerConfig()
+        known = [f.name for f in dataclasses.fields(TrackerConfig)]
         for key, value in values.items():
             if key not in known:
                 raise ValueError(f"unknown tracker setting '{key}' (known: {', '.join(known)})")
-            if (known[key] == "bool") != isinstance(value, bool):
-                expected = "true or false" if known[key] == "bool" else "a number"
+            switch = isinstance(getattr(defaults, key), bool)
+            if switch != isinstance(value, bool):
+                expected = "true or false" if switch else "a number"
                 raise ValueError(f"tracker setting '{key}' must be {expected}, got {value!r}")
             if value < 0:
                 raise ValueError(f"tracker setting '{key}' must be >= 0, got {value}")
