@@ -61,10 +61,13 @@ class NumpyActor:
 
     def mean_action(self, obs: EncodedObservation) -> np.ndarray:
         """Mean actions (B, 3) for observations with leading shape (B,) (or none: (1, 3))."""
-        physical = obs.physical.reshape(-1, *obs.physical.shape[-2:])
-        class_info = obs.class_info.reshape(-1, *obs.class_info.shape[-2:])
-        mask = obs.mask.reshape(-1, obs.mask.shape[-1])
-        b, k, _ = physical.shape
+        # the batch size named, not -1: numpy cannot infer it for an empty set (K = 0:
+        # no people yet and no team drone flying), which the torch network handles
+        b = math.prod(obs.mask.shape[:-1])
+        physical = obs.physical.reshape(b, *obs.physical.shape[-2:])
+        class_info = obs.class_info.reshape(b, *obs.class_info.shape[-2:])
+        mask = obs.mask.reshape(b, obs.mask.shape[-1])
+        k = physical.shape[1]
         h, d = self.heads, self.d_head
         # eq. (11): self-attention over the physical parts
         qkv = self._affine("actor.attention.query_key_value", physical).reshape(b, k, 3, h, d)

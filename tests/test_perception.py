@@ -55,6 +55,17 @@ def test_learned_policy_defaults_to_the_shipped_weights():
     assert view[2] == chooser.height
 
 
+@pytest.mark.parametrize("policy", ["greedy", "learned"])
+def test_a_lone_drone_with_no_people_yet_still_chooses(policy):
+    # a mesh drone's first estimates: no tracker confirmed, its team mate not yet flying
+    chooser = ViewpointChooser(SITE, "drone1", ["drone1", "drone2"], policy)
+    pose = np.array([10.0, 5.0, 0.0])
+    view = chooser.choose({"drone1": pose}, np.zeros((0, 2)), np.zeros((0, 2)),
+                          np.zeros((0, 6)), np.zeros((0, 6)))
+    assert np.isfinite(view).all() and view[2] == chooser.height
+    assert np.abs(view[:2] - pose[:2]).max() <= 10.0 + 1e-9
+
+
 def test_bad_policy_arguments_are_clear_errors(tmp_path, capsys):
     with pytest.raises(PolicyError, match="one of hover, greedy, learned"):
         ViewpointChooser(SITE, "drone1", ["drone1"], "random")
