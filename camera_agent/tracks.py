@@ -436,8 +436,15 @@ class TrackSet:
         return float(d.min()) < self.config.merge_appearance
 
     def reportable(self) -> np.ndarray:
-        """Indices of the trackers a camera reports as its output."""
-        return np.flatnonzero(self.confirmed & (self.misses <= self.config.report_max_misses))
+        """Indices of the trackers a camera reports as its output: confirmed, within
+        the report window, and, if confirmed on one detection alone (``confirm_hits``
+        1: one hit, no neighbour's tracker linked), only in the frame of it.  Coasting,
+        such a tracker is one unconfirmed sighting, and a false detection would be
+        reported twice."""
+        on_one = (self.hits == 1) & (self.last_frame >= 0)  # copies start at -1
+        on_one[on_one] = [len(self.lookup[k]) == 1 for k in np.flatnonzero(on_one)]
+        return np.flatnonzero(self.confirmed & (self.misses <= self.config.report_max_misses)
+                              & ~(on_one & (self.misses > 0)))
 
     def measured_recently(self, idx: np.ndarray) -> np.ndarray:
         """Whether this camera's own detections updated each of trackers ``idx`` within

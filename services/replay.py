@@ -78,13 +78,14 @@ TUNED_RATE_HZ = 4.0
 #: the merge of duplicates, the first frame, the report window and the manager's links,
 #: which ground positions from foot points defeat.  Along the ray a far person's foot
 #: point is metres uncertain (R of 0.5-1 m std) and at 2 fps the velocities are as
-#: noisy, so in a crowd geometry alone cannot tell people apart and appearance has to.  The synthetic re-ID features put two
-#: views of one person 0.1-0.35 apart (gallery cosine distance), two people ~0.6.
-#: Measured on the MultiviewX sample, network ground MOTA over seeds 0-9 (centralized in
-#: brackets); this config 76.9 (83.5), the defaults 19.9 (66.7).  Chosen on those same
-#: seeds of the one 10-frame sample, so they may fit it (the full WILDTRACK release is
-#: not here to check).  Each change undone alone, the rest kept (measured from 64.8
-#: (80.9), before the last three):
+#: noisy, so in a crowd geometry alone cannot tell people apart and appearance has to.
+#: The synthetic re-ID features put two views of one person 0.1-0.35 apart (gallery
+#: cosine distance), two people ~0.6.  Measured on the MultiviewX sample, network
+#: ground MOTA over seeds 0-9 (centralized in brackets): this config 80.1 (85.8; seeds
+#: 10-29, not used to choose: 80.6 (85.7)), the defaults 19.9 (66.7).  Chosen on seeds
+#: 0-9 of the one 10-frame sample, so they may fit it (the full WILDTRACK release is not
+#: here to check).  Each change undone alone, the rest kept (the first ones measured
+#: from 64.8 (80.9), before the last three):
 #:
 #: * local association's appearance gate 0.4, not the paper's 0.55 (too near the
 #:   distance between two people): 0.55 gives 51.2 (65.9); 0.3 and 0.5 were worse too;
@@ -114,18 +115,30 @@ TUNED_RATE_HZ = 4.0
 #:   manager re-links the right pair the same frame.  The same distance lets a tracker
 #:   that holds a neighbour's id unlinked give it up sooner (``_release_stale_ids``;
 #:   that part alone: 72.4, the links alone 74.3).  3 / 2 / 1 / 0.5 / 0.25 m: 68.7 /
-#:   71.2 / 73.8 / 74.6 / 75.3; the annotated boxes 90.3 -> 88.5;
+#:   71.2 / 73.8 / 74.6 / 75.3; the annotated boxes 90.3 -> 88.5.  Once trackers confirm
+#:   on one detection (the last step) 0.25 m: 0.5 m gives 79.1 (seeds 10-29: 80.3);
 #: * then the manager's gate 1.5 m, not the paper's 2 m (``dtm_gate_m``; also the reach
 #:   of a gallery-less copy in the local association): with appearance deciding among
 #:   the people inside it and links re-examined every frame, a tighter gate keeps a
 #:   person's two trackers from pairing with a neighbour's estimate of someone else.
-#:   2 / 1.5 / 1.25 / 1 m: 74.6 / 76.9 / 76.0 / 72.6; the annotated boxes 88.5 -> 89.2.
+#:   2 / 1.5 / 1.25 / 1 m: 74.6 / 76.9 / 76.0 / 72.6; the annotated boxes 88.5 -> 89.2;
+#: * then trackers confirmed on their first detection (``confirm_hits`` 1; 2 gives 77.6
+#:   (83.5)): false negatives 51 -> 39 a seed, false positives 32 -> 37, identity
+#:   switches 13 -> 10.5.  At 2 fps a person waits half a second to be reported, and a
+#:   tentative tracker
+#:   missed once (the sensor misses one view in ten, more in the crowd) is dropped and
+#:   starts over: two detections in a row were needed, which cost the first frames most
+#:   (frame 0: 12.6 -> 7.3 misses of 44 people, the detector's floor ~7).  A false
+#:   detection is then reported, but only in its own frame (``TrackSet.reportable``).
+#:   Keeping two hits but letting a tentative tracker outlive one miss gave 76.7 against
+#:   76.9 (before the report rule and the 0.25 m links).
 #:
-#: The annotated boxes as perfect detections: 82.9 with the defaults, 89.2 with this.
+#: The annotated boxes as perfect detections: 82.9 with the defaults, 89.6 with this.
 REPLAY_TRACKER = replace(TrackerConfig(), dtm_appearance_gate=0.5, merge_gate=3.0,
                          merge_velocity=3.0, lda_appearance_gate=0.4,
                          lda_geometric_only_gate=0.0, announce_tentative=True,
-                         report_max_misses=2, link_break_m=0.5, dtm_gate_m=1.5)
+                         report_max_misses=2, link_break_m=0.25, dtm_gate_m=1.5,
+                         confirm_hits=1)
 #: Both datasets' images.
 IMAGE_SIZE = (1920, 1080)
 MIN_SHARED_GROUND_M2 = 4.0

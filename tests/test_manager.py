@@ -290,6 +290,47 @@ def test_lost_track_is_reported_while_coasting_then_deleted():
     assert len(trackers["a"].tracks) == 0
 
 
+def test_a_tracker_on_one_detection_is_reported_only_in_its_frame_unless_linked():
+    # confirm_hits 1: a lone detection is reported at once, but not while it coasts;
+    # a second detection makes it a track that is reported through the window
+    cams = {"a": camera(0, 0, 0)}
+    trackers = make(cams, confirm_hits=1, report_max_misses=2)
+    seen_at = {0, 4, 5}
+    reported = []
+    for k in range(9):
+        xy = walk([20, 0], [0.4, 0], k)[None] if k in seen_at else np.zeros((0, 2))
+        step(trackers, cams, {}, ([1] * len(xy), xy, {"a"}), k)
+        reported.append(len(trackers["a"].estimates().ids))
+    assert reported == [1, 0, 0, 0, 1, 1, 1, 1, 0]
+    # two cameras' first detections, linked: two sightings, reported while coasting
+    cams = {"a": camera(0, 0, 0), "b": camera(40, 0, np.pi)}
+    trackers = make(cams, confirm_hits=1, report_max_misses=2)
+    graph = {"a": ["b"], "b": ["a"]}
+    reported = []
+    for k in range(4):
+        seen = {"a", "b"} if k == 0 else set()
+        step(trackers, cams, graph, ([1], walk([20, 0], [0.4, 0], k)[None], seen), k)
+        reported.append(len(trackers["a"].estimates().ids))
+    assert reported == [1, 1, 1, 0]
+
+
+def test_a_neighbours_copy_is_reported_while_its_neighbour_measures_it():
+    # a copy never measured here is not a tracker "confirmed on one detection": it is
+    # reported as its neighbour's support allows, coasting or not
+    cams = {"a": camera(0, 0, 0), "b": camera(40, 0, np.pi)}
+    trackers = make(cams, report_max_misses=2)
+    graph = {"a": ["b"], "b": ["a"]}
+    reported = []
+    for k in range(8):
+        seen = {"a"} if k <= 3 else set()  # a's tracker coasts from frame 4 on
+        step(trackers, cams, graph, ([1], walk([20, 0], [0.4, 0], k)[None], seen), k)
+        est = trackers["b"].estimates()
+        assert not est.measured.any()
+        reported.append(len(est.ids))
+    assert trackers["b"].tracks.hits.tolist() == [1]  # the copy, never associated at b
+    assert reported == [0, 1, 1, 1, 1, 1, 0, 0]
+
+
 def test_duplicates_merge_but_side_by_side_people_do_not():
     cams = {"a": camera(0, 0, 0)}
     tr = make(cams)["a"]
