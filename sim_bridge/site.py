@@ -507,6 +507,10 @@ class Site(_Strict):
                 raise ValueError(f"tracker setting '{key}' must be {expected}, got {value!r}")
             if value < 0:
                 raise ValueError(f"tracker setting '{key}' must be >= 0, got {value}")
+            # frame and hit counts: tracker_config's int() would truncate 2.7 to 2
+            if type(getattr(defaults, key)) is int and not float(value).is_integer():
+                raise ValueError(f"tracker setting '{key}' must be a whole number, "
+                                 f"got {value}")
         return values
 
     def sensor_noise(self) -> SensorNoise:

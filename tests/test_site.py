@@ -93,6 +93,8 @@ def test_relative_base_and_trajectory_file(tmp_path):
     ('[tracker]\nmax_mises = 3\n', "tracker", "unknown tracker setting 'max_mises'"),
     ('[sensor]\nbox_noise_frac = 0\n', "sensor.box_noise_frac", "greater than 0"),
     ('[tracker]\nmax_misses = -3\n', "tracker", "must be >= 0"),
+    ('[tracker]\nmax_misses = 2.7\n', "tracker",
+     "tracker setting 'max_misses' must be a whole number, got 2.7"),
     ('[tracker]\nannounce_tentative = 1\n', "tracker",
      "'announce_tentative' must be true or false, got 1"),
     ('[tracker]\nmax_misses = true\n', "tracker", "'max_misses' must be a number, got True"),
