@@ -36,6 +36,11 @@ from .pipeline import RunRecord
 
 #: How long after the end message missing reports are waited for.
 END_GRACE_S = 3.0
+#: How long the evaluator goes on listening once every static camera has reported every
+#: frame: a drone's reports of the last frames may still be on their way.  The simulator
+#: paces on them, so they left before its end message, but messages from different
+#: publishers may arrive in any order.
+END_SETTLE_S = 0.5
 
 
 def _estimates(msg) -> TrackEstimates:
@@ -66,6 +71,7 @@ class MeshEvaluator:
         self.frames: int | None = None
         self.seed = 0
         self.ended_at: float | None = None
+        self.last_report_at = time.monotonic()
         self.complete: set[int] = set()  # frames whose truth and every report are in
         self.lock = threading.Condition()
 
@@ -91,6 +97,7 @@ class MeshEvaluator:
         if origin is not None and (origin[0] in self.models or origin[0] in self.drones):
             with self.lock:
                 self.reports[origin[1]][origin[0]] = data
+                self.last_report_at = time.monotonic()
                 self._check_complete(origin[1])
 
     def on_tracks(self, data: bytes) -> None:
@@ -138,6 +145,11 @@ class MeshEvaluator:
             return False
         return (len(self.complete) >= self.frames
                 or time.monotonic() - self.ended_at > END_GRACE_S)
+
+    def _settled(self) -> bool:
+        """No report for ``END_SETTLE_S`` since the end message or the last report."""
+        return (self.ended_at is not None
+                and time.monotonic() - max(self.ended_at, self.last_report_at) > END_SETTLE_S)
 
     def _report(self, data: bytes | None) -> tuple[TrackEstimates, np.ndarray]:
         """A report's estimates and beliefs (n, G) ((0, 0) for a missing report)."""
@@ -200,7 +212,7 @@ class MeshEvaluator:
             declared.append(session.liveliness().declare_token(keys.agent(name, EVALUATOR_ID)))
             last_change, seen = time.monotonic(), -1
             with self.lock:
-                while not stop and not self._finished():
+                while not stop and not (self._finished() and self._settled()):
                     self.lock.wait(0.2)
                     done = len(self.complete)
                     if done != seen:

@@ -9,9 +9,12 @@ import sys
 import threading
 import time
 
+import numpy as np
 import pytest
 
-from protocol import TrackerMessage, encode, keys
+from protocol import (ControlMessage, EstimatesMessage, TrackerMessage, TruthMessage, encode,
+                      encode_control, encode_estimates, encode_truth, keys)
+from services.evaluate import END_SETTLE_S, EVALUATOR_ID, MeshEvaluator
 from services.mesh import MeshSettings, open_session, resolve_settings
 from services.status import agent_status
 from services.up import free_port, wait_for_port
@@ -494,3 +497,47 @@ def test_injected_loss_drops_what_an_agent_sends_its_neighbours_only(router):
     finally:
         stop(cam2)
     assert cam2.returncode == 0, cam2.stderr.read()
+
+
+def test_the_evaluator_waits_for_drone_reports_that_follow_the_end_message(router):
+    # The simulator paces on the drones' reports too, so they leave before its end
+    # message; but messages from different publishers may arrive in any order, and
+    # a drone's last report can land after the end (seen under CI load: 23 of 24).
+    site = load_site("street-busy")
+    drone = site.drones[0].id
+
+    def report(sender):
+        return encode_estimates(EstimatesMessage(
+            sender=sender, frame=0, cycle_ms=1.0, ids=np.zeros(0, np.int64),
+            global_ids=np.zeros(0, np.int64), x=np.zeros((0, 7)), P=np.zeros((0, 7, 7)),
+            measured=np.zeros(0, bool), beliefs=np.zeros((0, 0))))
+
+    def one_frame_then_a_late_drone():
+        wait_alive(router, site.name, [EVALUATOR_ID])
+        session = open_session(MeshSettings(connect=(router,)))
+        try:
+            session.put(keys.truth(site.name), encode_truth(TruthMessage(
+                frame=0, time=0.0, ids=np.zeros(0, np.int64), positions=np.zeros((0, 3)),
+                velocities=np.zeros((0, 2)), headings=np.zeros(0), radii=np.zeros(0),
+                heights=np.zeros(0), classes=np.zeros(0, np.int64))))
+            for cam in site.cameras:
+                session.put(keys.estimates(site.name, cam.id), report(cam.id))
+            session.put(keys.control(site.name),
+                        encode_control(ControlMessage(event="end", frames=1, seed=0)))
+            time.sleep(0.5 * END_SETTLE_S)  # every static camera is in: complete
+            session.put(keys.estimates(site.name, drone), report(drone))
+            time.sleep(0.2)
+        finally:
+            session.close()
+
+    sender = threading.Thread(target=one_frame_then_a_late_drone)
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    sender.start()
+    try:
+        record = MeshEvaluator(site, MeshSettings(connect=(router,))).run(idle_timeout_s=20)
+    finally:
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+        sender.join(30)
+    assert not record.interrupted and record.frames == 1
+    assert record.drones == {"frames_reported": {d.id: int(d.id == drone) for d in site.drones}}
