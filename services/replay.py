@@ -125,13 +125,13 @@ TUNED_RATE_HZ = 4.0
 #: * then trackers confirmed on their first detection (``confirm_hits`` 1; 2 gives 77.6
 #:   (83.5)): false negatives 51 -> 39 a seed, false positives 32 -> 37, identity
 #:   switches 13 -> 10.5.  At 2 fps a person waits half a second to be reported, and a
-#:   tentative tracker
-#:   missed once (the sensor misses one view in ten, more in the crowd) is dropped and
-#:   starts over: two detections in a row were needed, which cost the first frames most
-#:   (frame 0: 12.6 -> 7.3 misses of 44 people, the detector's floor ~7).  A false
-#:   detection is then reported, but only in its own frame (``TrackSet.reportable``).
-#:   Keeping two hits but letting a tentative tracker outlive one miss gave 76.7 against
-#:   76.9 (before the report rule and the 0.25 m links).
+#:   tentative tracker missed once (the sensor misses one view in ten, more in the
+#:   crowd) is dropped and starts over: two detections in a row were needed, which cost
+#:   the first frames most (frame 0: 12.6 -> 7.3 misses of 44 people, the detector's
+#:   floor ~7).  A false detection is then reported, but only in its own frame
+#:   (``TrackSet.reportable``).  Keeping two hits but letting a tentative tracker
+#:   outlive one miss gave 76.7 against 76.9 (before the report rule and the 0.25 m
+#:   links).
 #:
 #: The annotated boxes as perfect detections: 82.9 with the defaults, 89.6 with this.
 REPLAY_TRACKER = replace(TrackerConfig(), dtm_appearance_gate=0.5, merge_gate=3.0,

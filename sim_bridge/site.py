@@ -501,14 +501,15 @@ class Site(_Strict):
         for key, value in values.items():
             if key not in known:
                 raise ValueError(f"unknown tracker setting '{key}' (known: {', '.join(known)})")
-            switch = isinstance(getattr(defaults, key), bool)
+            default = getattr(defaults, key)
+            switch = isinstance(default, bool)
             if switch != isinstance(value, bool):
                 expected = "true or false" if switch else "a number"
                 raise ValueError(f"tracker setting '{key}' must be {expected}, got {value!r}")
             if value < 0:
                 raise ValueError(f"tracker setting '{key}' must be >= 0, got {value}")
             # frame and hit counts: tracker_config's int() would truncate 2.7 to 2
-            if type(getattr(defaults, key)) is int and not float(value).is_integer():
+            if type(default) is int and not float(value).is_integer():
                 raise ValueError(f"tracker setting '{key}' must be a whole number, "
                                  f"got {value}")
         return values
