@@ -104,6 +104,8 @@ class CameraAgent:
         self._session = None
         self._track_subs: dict[str, object] = {}  # neighbour -> its tracks subscriber
         self._late: dict[str, frozenset[str]] = {}  # what -> who missed the last deadline
+        # what -> (frame, when it was fused, who of those logged missing has not come yet)
+        self._overdue: dict[str, tuple[int, float, set[str]]] = {}
 
     # -- callbacks (Zenoh threads) ----------------------------------------------------
     def _decode_from(self, sample, decoder, what: str):
@@ -135,6 +137,7 @@ class CameraAgent:
             if msg.frame > self.frame:
                 self._inbox[msg.frame][sender] = msg
             self._latest[sender] = (time.monotonic(), msg)
+            self._arrived_late("tracks", sender, msg.frame)
             self._arrived.notify_all()
 
     def _on_pose(self, sample) -> None:
@@ -155,6 +158,7 @@ class CameraAgent:
             self.beliefs_received[owner] = self.beliefs_received.get(owner, 0) + 1
             self._belief_frames[msg.sender] = max(msg.frame,
                                                   self._belief_frames.get(msg.sender, -1))
+            self._arrived_late("beliefs", msg.sender, msg.frame)
             self._arrived.notify_all()
 
     def _wait_for_beliefs(self, frame: int) -> None:
@@ -184,8 +188,20 @@ class CameraAgent:
         if missing:
             say(f"{self.camera_id}: frame {frame}: fused without the {what} of "
                 f"{', '.join(sorted(missing))} (deadline {1e3 * self.deadline:.0f} ms)")
+            self._overdue[what] = (frame, time.monotonic(), set(missing))
         else:
             say(f"{self.camera_id}: frame {frame}: every neighbour's {what} in time again")
+
+    def _arrived_late(self, what: str, sender: str, frame: int) -> None:
+        """Say how late a message logged missing by :meth:`_report_late` came, if it
+        comes: a slow neighbour (raise ``--deadline-ms``) and a lost message (it never
+        comes) call for different remedies.  Called holding ``_arrived``."""
+        overdue = self._overdue.get(what)
+        if overdue is None or overdue[0] != frame or sender not in overdue[2]:
+            return
+        overdue[2].discard(sender)
+        say(f"{self.camera_id}: frame {frame}: the {what} of {sender} came "
+            f"{1e3 * (time.monotonic() - overdue[1]):.0f} ms after the deadline")
 
     def set_pose(self, drone: str, position: np.ndarray, yaw_deg: float) -> None:
         """A drone's latest pose (a drone's agent sets its own from telemetry)."""
@@ -279,6 +295,8 @@ class CameraAgent:
                 self.dropped += 1
                 say(f"{self.camera_id}: dropped a sensor frame: {err}")
                 return
+            if s.frame <= self.frame:
+                return  # the simulator's resend of a frame this agent has observed
             start = time.perf_counter()
             frame = s.frame
             cam = PinholeCamera(s.focal, s.cx, s.cy, s.width, s.height, s.rotation, s.position)

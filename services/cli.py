@@ -661,7 +661,7 @@ def build_parser() -> argparse.ArgumentParser:
     upp.add_argument("--drones", type=_non_negative, default=0, metavar="N",
                      help="also fly the site's first N drones: the sim serves their "
                           "autopilots over MAVLink, a drone agent each flies and tracks")
-    upp.add_argument("--deadline-ms", type=float, default=2000.0,
+    upp.add_argument("--deadline-ms", type=float, default=3000.0,
                      help="cameras' wait for neighbours per frame; longer than an agent's "
                           "default so that a simulation over processes is exactly "
                           "reproducible even on a loaded machine")

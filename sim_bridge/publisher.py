@@ -38,6 +38,14 @@ from .world import World
 EVALUATOR_ID = "evaluator"
 #: Longest wait, once every agent is live, for its sensor subscription to reach the sim.
 SUBSCRIBERS_WAIT_S = 10.0
+#: Frame-synchronous: an agent that has not reported a frame this long after it was
+#: published gets its sensor frame again (and again, until ``step_timeout``).  Zenoh's
+#: default delivery may drop a sample (congestion, a route still settling at the start);
+#: an agent that never saw frame k would leave its neighbours to fuse k without it and
+#: the run would no longer reproduce `ommatidia run`.  Agents ignore a frame they have
+#: already observed, so a resend to one that is merely slow costs only the bytes.  Well
+#: under `ommatidia up`'s 3 s neighbour deadline, so a resent frame's tracks still count.
+SENSOR_RESEND_S = 1.0
 
 
 def sensor_message(frame) -> SensorMessage:
@@ -160,6 +168,37 @@ def _wait_for_the_mesh(changed: threading.Condition, gone: set[str], wanted: set
         changed.wait_for(lambda: not wanted <= gone or bool(stop), timeout=timeout)
 
 
+def _await_reports(changed: threading.Condition, unreported, timeout: float, stop: Stop,
+                   resend) -> set[str]:
+    """Wait up to ``timeout`` until ``unreported()`` (called holding ``changed``: the
+    agents still owing this frame's report; one that dies meanwhile drops out) is empty;
+    every :data:`SENSOR_RESEND_S` without it, ``resend(agents, attempt)`` sends those
+    agents their frame again.  Returns the agents that never reported."""
+    give_up = time.monotonic() + timeout
+    attempt = 0
+    while True:
+        with changed:
+            left = give_up - time.monotonic()
+            if changed.wait_for(lambda: not unreported() or bool(stop),
+                                timeout=max(0.0, min(left, SENSOR_RESEND_S))):
+                return unreported()
+            owing = unreported()
+        if left <= SENSOR_RESEND_S:
+            return owing
+        attempt += 1
+        resend(owing, attempt)
+
+
+def _resend(frame: int, agents: set[str], attempt: int, pubs: dict, frames_out: dict) -> None:
+    """Frame ``frame``'s sensor messages again to ``agents`` (said once a frame)."""
+    if attempt == 1:
+        say(f"sim: frame {frame}: no report from {', '.join(sorted(agents))} after "
+            f"{SENSOR_RESEND_S:.1f} s; sending the frame again")
+    for agent in sorted(agents):
+        if agent in frames_out:
+            pubs[agent].put(frames_out[agent])
+
+
 def _serve(site, world, name, cams, settings, wait_agents_s, step_timeout_s, realtime, stop,
            seed, autopilots, awaited: set[str]) -> int:
     session = open_session(settings)
@@ -239,11 +278,12 @@ def _serve(site, world, name, cams, settings, wait_agents_s, step_timeout_s, rea
             if realtime:
                 time.sleep(max(0.0, period - (time.monotonic() - started)))
                 continue
+            late = _await_reports(
+                changed, lambda: (waiting_for & live()) - reported.get(k, set()),
+                step_timeout_s, stop,
+                lambda agents, attempt: _resend(k, agents, attempt, pubs, frames_out))
             with changed:
-                # an agent that dies meanwhile is waited for no longer
-                changed.wait_for(lambda: reported.get(k, set()) >= waiting_for & live()
-                                 or bool(stop), timeout=step_timeout_s)
-                late = (waiting_for & live()) - reported.pop(k, set())
+                reported.pop(k, None)
             if not late:
                 latencies.append(time.monotonic() - published)
             if late:

@@ -12,13 +12,16 @@ import time
 import numpy as np
 import pytest
 
-from protocol import (ControlMessage, EstimatesMessage, TrackerMessage, TruthMessage, encode,
-                      encode_control, encode_estimates, encode_truth, keys)
+from protocol import (ControlMessage, EstimatesMessage, TrackerMessage, TruthMessage,
+                      decode_sensor, encode, encode_control, encode_estimates, encode_sensor,
+                      encode_truth, estimates_origin, keys)
 from services.evaluate import END_SETTLE_S, EVALUATOR_ID, MeshEvaluator
-from services.mesh import MeshSettings, open_session, resolve_settings
+from services.mesh import MeshSettings, Stop, open_session, resolve_settings
 from services.status import agent_status
 from services.up import free_port, wait_for_port
+from sim_bridge.publisher import SENSOR_RESEND_S, sensor_message, wait_for_subscribers
 from sim_bridge.site import load_site
+from sim_bridge.world import World
 
 from processes import ommatidia, stop
 
@@ -48,9 +51,19 @@ def wait_alive(endpoint, site, ids, timeout=30):
         session.close()
 
 
+def mesh_trouble(logs):
+    """What the processes of an `up` run logged that would make its numbers differ from
+    `ommatidia run`'s: a message past its deadline (and how late it came, if it did), an
+    observation longer than it, a frame resent or never reported."""
+    return [line for p in sorted(logs.glob("*.log")) for line in p.read_text().splitlines()
+            if re.search(r"fused without|after the deadline|longer than|no report", line)]
+
+
 def test_up_reproduces_run_exactly(tmp_path):
+    logs = tmp_path / "logs"
     mesh = subprocess.run([sys.executable, "-m", "services.cli", "up", "street-sparse",
-                           "--frames", "60", "--seed", "2", "--json", str(tmp_path / "up.json")],
+                           "--frames", "60", "--seed", "2", "--json", str(tmp_path / "up.json"),
+                           "--logs", str(logs)],
                           capture_output=True, text=True, timeout=240)
     assert mesh.returncode == 0, mesh.stderr[-3000:]
     local = subprocess.run([sys.executable, "-m", "services.cli", "run", "street-sparse",
@@ -61,7 +74,7 @@ def test_up_reproduces_run_exactly(tmp_path):
     a = json.loads((tmp_path / "up.json").read_text())
     b = json.loads((tmp_path / "run.json").read_text())
     assert a["frames"] == b["frames"] == 60 and a["seed"] == 2
-    assert a["tracking"] == b["tracking"]
+    assert a["tracking"] == b["tracking"], mesh_trouble(logs)
 
 
 def test_up_static_baseline_reproduces_run_with_its_classification(tmp_path):
@@ -76,10 +89,7 @@ def test_up_static_baseline_reproduces_run_with_its_classification(tmp_path):
     assert "5 camera agents" in mesh.stderr
     assert {p.stem for p in logs.glob("*.log")} == {"router", "sim", "cam1", "cam2", "cam3",
                                                    "cam4", "cam5"}
-    # a message later than the deadline would make the numbers differ from `run`'s;
-    # the agents' logs say which and when
-    late = [line for p in logs.glob("cam*.log") for line in p.read_text().splitlines()
-            if "fused without" in line]
+    late = mesh_trouble(logs)
     local = subprocess.run([sys.executable, "-m", "services.cli", "run", *flags, "--json",
                             str(tmp_path / "run.json"), "--plot", "none", "--quiet"],
                            capture_output=True, text=True, timeout=240)
@@ -219,6 +229,14 @@ def test_a_camera_follows_the_drones_as_they_fly(router):
     assert cam1.returncode == 0, cam1.stderr.read()
 
 
+def empty_report(sender, frame):
+    """An agent's estimates for ``frame`` with nobody in them (what paces the simulator)."""
+    return encode_estimates(EstimatesMessage(
+        sender=sender, frame=frame, cycle_ms=1.0, ids=np.zeros(0, np.int64),
+        global_ids=np.zeros(0, np.int64), x=np.zeros((0, 7)), P=np.zeros((0, 7, 7)),
+        measured=np.zeros(0, bool), beliefs=np.zeros((0, 0))))
+
+
 def test_a_missing_camera_never_blocks_the_others(router, tmp_path):
     env = {"OMMATIDIA_CONNECT": router}
     evaluator = ommatidia("evaluate", "street-sparse", "--json", str(tmp_path / "m.json"),
@@ -243,6 +261,16 @@ def test_a_missing_camera_never_blocks_the_others(router, tmp_path):
     assert per_cam["cam1"]["mota"] > 50 and per_cam["cam3"]["num_matches"] == 0
 
 
+def sim_said(router, site, *flags):
+    """What `ommatidia sim SITE --no-drones FLAGS` on ``router`` said, run to its end."""
+    sim = ommatidia("sim", site, "--no-drones", *flags, env={"OMMATIDIA_CONNECT": router})
+    try:
+        assert sim.wait(120) == 0
+    finally:
+        stop(sim)
+    return sim.stderr.read()
+
+
 def test_the_first_frame_waits_for_the_cameras_subscriptions(router):
     # live cam1 and cam2, but only cam1 subscribed to its sensor frames: the simulator
     # waits for cam2's subscription (a token alone is not enough), then says so and
@@ -254,14 +282,8 @@ def test_the_first_frame_waits_for_the_cameras_subscriptions(router):
                                          lambda s: frames.append(s.payload.to_bytes()))
         tokens = [session.liveliness().declare_token(keys.agent("street-sparse", a))
                   for a in ("cam1", "cam2", "evaluator")]
-        sim = ommatidia("sim", "street-sparse", "--no-drones", "--frames", "2",
-                        "--wait-agents", "1", "--step-timeout", "0.2",
-                        env={"OMMATIDIA_CONNECT": router})
-        try:
-            assert sim.wait(60) == 0
-        finally:
-            stop(sim)
-        said = sim.stderr.read()
+        said = sim_said(router, "street-sparse", "--frames", "2", "--wait-agents", "1",
+                        "--step-timeout", "0.2")
         for entity in [*tokens, sub]:
             entity.undeclare()
     finally:
@@ -271,6 +293,87 @@ def test_the_first_frame_waits_for_the_cameras_subscriptions(router):
     assert deaf == ["sim: cam2 up but not subscribed to its sensor frames after 10 s; "
                     "starting anyway"]
     assert len(frames) == 2
+
+
+def test_the_simulator_sends_a_frame_again_to_a_camera_that_missed_it(router):
+    # stand-ins for street-sparse's cameras report each frame they get, but the first copy
+    # of frame 0 to cam2 is "lost": the simulator hears nothing from cam2 for
+    # SENSOR_RESEND_S, sends it frame 0 again, and the sequence goes on with cam2's report
+    # (without the resend it would wait out the 30 s step timeout)
+    site = "street-sparse"
+    cams = [c.id for c in load_site(site).cameras]
+    got = {c: [] for c in cams}
+    session = open_session(MeshSettings(connect=(router,)))
+    try:
+        reports = {c: session.declare_publisher(keys.estimates(site, c)) for c in cams}
+
+        def on_sensor(cam):
+            def take(sample):
+                frame = decode_sensor(sample.payload.to_bytes()).frame
+                got[cam].append(frame)
+                if (cam, got[cam]) != ("cam2", [0]):
+                    reports[cam].put(empty_report(cam, frame))
+            return take
+
+        subs = [session.declare_subscriber(keys.sensor(site, c), on_sensor(c)) for c in cams]
+        tokens = [session.liveliness().declare_token(keys.agent(site, a))
+                  for a in (*cams, EVALUATOR_ID)]
+        said = sim_said(router, site, "--frames", "3", "--step-timeout", "30")
+        for entity in [*tokens, *subs, *reports.values()]:
+            entity.undeclare()
+    finally:
+        session.close()
+    assert f"sim: frame 0: no report from cam2 after {SENSOR_RESEND_S:.1f} s; sending the " \
+           "frame again" in said, said
+    assert "going on" not in said, said
+    assert got == {"cam1": [0, 1, 2], "cam2": [0, 0, 1, 2], "cam3": [0, 1, 2]}
+
+
+def test_a_camera_observes_a_resent_frame_once_and_says_how_late_a_neighbour_was(router):
+    # the simulator's resend can reach an agent that had the frame after all: it must not
+    # track the same detections twice (one report per frame, frames in order); and a
+    # neighbour's message that misses the deadline but comes is logged with its lateness
+    # (a lost one never is)
+    from camera_agent.manager import CameraTracker
+    site = load_site("street-sparse")
+    world = World(site, seed=0, frames=2)
+    steps = [world.step() for _ in range(2)]
+    late_one = site.neighbours_of("cam1")[0]
+    neighbour = CameraTracker(late_one)
+    truth, sensed = steps[0]
+    seen = sensed[late_one]
+    neighbour.observe(truth.frame, truth.time, seen.camera, seen.boxes, seen.depth, seen.features)
+    env = {"OMMATIDIA_CONNECT": router}
+    cam = ommatidia("camera", site.name, "--id", "cam1", "--deadline-ms", "50", env=env)
+    reported = []
+    session = open_session(MeshSettings(connect=(router,)))
+    try:
+        wait_alive(router, site.name, ["cam1"])
+        sub = session.declare_subscriber(keys.estimates(site.name, "cam1"),
+                                         lambda s: reported.append(estimates_origin(
+                                             s.payload.to_bytes())[1]))
+        sensor = session.declare_publisher(keys.sensor(site.name, "cam1"))
+        assert wait_for_subscribers({"cam1": sensor}, 10, Stop()) == set()
+        first, second = (encode_sensor(sensor_message(sensed["cam1"])) for _, sensed in steps)
+        for data in (first, first, second):
+            sensor.put(data)
+            time.sleep(0.3)
+        session.put(keys.tracks(site.name, late_one), encode(neighbour.outgoing()))
+        time.sleep(0.3)
+        session.put(keys.control(site.name),
+                    encode_control(ControlMessage(event="end", frames=2, seed=0)))
+        assert cam.wait(30) == 0, cam.stderr.read()
+        for entity in (sub, sensor):
+            entity.undeclare()
+    finally:
+        session.close()
+        stop(cam)
+    assert reported == [0, 1]
+    said = cam.stderr.read()
+    assert f"cam1: frame 0: fused without the tracks of {late_one} (deadline 50 ms)" in said
+    came = re.findall(rf"cam1: frame 0: the tracks of {late_one} came (\d+) ms after the "
+                      "deadline", said)
+    assert len(came) == 1 and int(came[0]) < 5000, said
 
 
 def test_up_stops_everything_when_a_child_dies(tmp_path):
@@ -305,7 +408,6 @@ def test_up_stops_everything_when_a_child_dies(tmp_path):
 
 
 def test_settings_come_from_flags_then_environment_then_site(monkeypatch):
-    from sim_bridge.site import load_site
     site = load_site("street")
     assert resolve_settings(site=site).connect == ("tcp/127.0.0.1:7447",)
     monkeypatch.setenv("OMMATIDIA_CONNECT", "tcp/127.0.0.1:1111,tcp/127.0.0.1:2222")
@@ -346,8 +448,6 @@ def test_keys_refuse_ids_that_would_break_the_key_space():
 def test_tracker_messages_are_compact_on_real_data():
     from protocol import as_json_bytes
     from camera_agent.manager import CameraTracker
-    from sim_bridge.site import load_site
-    from sim_bridge.world import World
     site = load_site("street-busy")
     world = World(site, 0, 30)
     trackers = {c: CameraTracker(c) for c in world.cameras}
@@ -506,12 +606,6 @@ def test_the_evaluator_waits_for_drone_reports_that_follow_the_end_message(route
     site = load_site("street-busy")
     drone = site.drones[0].id
 
-    def report(sender):
-        return encode_estimates(EstimatesMessage(
-            sender=sender, frame=0, cycle_ms=1.0, ids=np.zeros(0, np.int64),
-            global_ids=np.zeros(0, np.int64), x=np.zeros((0, 7)), P=np.zeros((0, 7, 7)),
-            measured=np.zeros(0, bool), beliefs=np.zeros((0, 0))))
-
     def one_frame_then_a_late_drone():
         wait_alive(router, site.name, [EVALUATOR_ID])
         session = open_session(MeshSettings(connect=(router,)))
@@ -521,11 +615,11 @@ def test_the_evaluator_waits_for_drone_reports_that_follow_the_end_message(route
                 velocities=np.zeros((0, 2)), headings=np.zeros(0), radii=np.zeros(0),
                 heights=np.zeros(0), classes=np.zeros(0, np.int64))))
             for cam in site.cameras:
-                session.put(keys.estimates(site.name, cam.id), report(cam.id))
+                session.put(keys.estimates(site.name, cam.id), empty_report(cam.id, 0))
             session.put(keys.control(site.name),
                         encode_control(ControlMessage(event="end", frames=1, seed=0)))
             time.sleep(0.5 * END_SETTLE_S)  # every static camera is in: complete
-            session.put(keys.estimates(site.name, drone), report(drone))
+            session.put(keys.estimates(site.name, drone), empty_report(drone, 0))
             time.sleep(0.2)
         finally:
             session.close()
