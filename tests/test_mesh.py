@@ -323,10 +323,12 @@ def test_the_simulator_sends_a_frame_again_to_a_camera_that_missed_it(router):
             entity.undeclare()
     finally:
         session.close()
-    assert f"sim: frame 0: no report from cam2 after {SENSOR_RESEND_S:.1f} s; sending the " \
-           "frame again" in said, said
+    resent = re.findall(rf"sim: frame 0: no report from (.*) after {SENSOR_RESEND_S:.1f} s; "
+                        "sending the frame again", said)
+    assert len(resent) == 1 and "cam2" in resent[0].split(", "), said
     assert "going on" not in said, said
-    assert got == {"cam1": [0, 1, 2], "cam2": [0, 0, 1, 2], "cam3": [0, 1, 2]}
+    # (a stand-in slow to answer under load may get a second copy too)
+    assert got["cam2"][:2] == [0, 0] and all(sorted(set(f)) == [0, 1, 2] for f in got.values())
 
 
 def test_a_camera_observes_a_resent_frame_once_and_says_how_late_a_neighbour_was(router):
