@@ -35,7 +35,7 @@ from collections import defaultdict
 import numpy as np
 
 from protocol import (EstimatesMessage, ProtocolError, decode, decode_control, decode_pose,
-                      decode_sensor, encode, encode_estimates, keys)
+                      decode_sensor, encode, encode_estimates, keys, sensor_frame)
 from services.mesh import LinkFaults, MeshSettings, Stop, open_session, say
 from sim_bridge.site import Site, SiteError
 
@@ -45,9 +45,12 @@ from .video import VIDEO_NOISE, VIDEO_TRACKER, Observation, VideoCamera
 
 
 FRAMES_AHEAD_LIMIT = 64
-"""A neighbour's message for a frame this far beyond the agent's own is refused: no
-simulator or clock runs that far ahead of a live agent, and such frames would sit in the
-inbox for ever (a spoofer's "timestamp from the future")."""
+"""Frame-synchronous: a neighbour's message for a frame this far beyond the newest this
+agent knows of (see :meth:`CameraAgent._horizon`) is refused: no simulator runs that far
+ahead of a live agent, and such frames would sit in the inbox for ever (a spoofer's
+"timestamp from the future").  In real time only each neighbour's latest message is
+kept, and frame numbers are each agent's own (a video camera counts from its start), so
+there is no such bound."""
 #: A video camera's ids are numbered from wall-clock ticks of this rate (see
 #: camera_agent.tracks.LIFE_ID_BLOCK: under 256 new trackers per tick).
 VIDEO_LIFE_TICKS_HZ = 4.0
@@ -100,6 +103,7 @@ class CameraAgent:
         self._arrived = threading.Condition()
         self._end_frames: int | None = None
         self.frame, self.cycle_ms, self.dropped = -1, 0.0, 0
+        self._sensed = -1  # the newest sensor frame received
         self.received: dict[str, int] = {}  # tracker messages per sender
         self._session = None
         self._track_subs: dict[str, object] = {}  # neighbour -> its tracks subscriber
@@ -127,18 +131,38 @@ class CameraAgent:
         if got is None:
             return
         sender, msg = got
-        if msg.frame > self.frame + FRAMES_AHEAD_LIMIT:
+        if not self.realtime and msg.frame > self._horizon():
             self.dropped += 1
             say(f"{self.camera_id}: dropped a message from {sender}: frame {msg.frame} is "
-                f"more than {FRAMES_AHEAD_LIMIT} frames ahead of this agent's {self.frame}")
+                f"more than {FRAMES_AHEAD_LIMIT} frames ahead of frame "
+                f"{self._horizon() - FRAMES_AHEAD_LIMIT}")
             return
         with self._arrived:
             self.received[sender] = self.received.get(sender, 0) + 1
-            if msg.frame > self.frame:
+            if not self.realtime and msg.frame > self.frame:
                 self._inbox[msg.frame][sender] = msg
             self._latest[sender] = (time.monotonic(), msg)
             self._arrived_late("tracks", sender, msg.frame)
             self._arrived.notify_all()
+
+    def _on_sensor(self, sample) -> None:
+        data = sample.payload.to_bytes()
+        try:
+            frame = sensor_frame(data)
+        except ProtocolError:
+            frame = -1  # the cycle's full decode says what is wrong with it
+        with self._arrived:
+            self._sensed = max(self._sensed, frame)
+        self._frames.put(data)
+
+    def _horizon(self) -> int:
+        """The last frame a neighbour's message may be for: ``FRAMES_AHEAD_LIMIT`` past
+        the newest frame this agent knows of, its own or the newest sensor frame it has
+        been sent.  An agent (re)started in a running sequence has observed nothing
+        yet, and its neighbours' messages for the frame it is about to observe are not
+        from the future: measured from its own frame (-1) they were refused, and its
+        first frame was fused alone."""
+        return max(self.frame, self._sensed) + FRAMES_AHEAD_LIMIT
 
     def _on_pose(self, sample) -> None:
         got = self._decode_from(sample, decode_pose, "pose")
@@ -149,7 +173,7 @@ class CameraAgent:
         owner = keys.last_chunk(sample.key_expr)
         try:
             msg = self.shared.receive(sample.payload.to_bytes(), owner,
-                                      max_frame=self.frame + FRAMES_AHEAD_LIMIT)
+                                      max_frame=self._horizon())
         except ProtocolError as err:
             self.dropped += 1
             say(f"{self.camera_id}: dropped a belief from {owner}: {err}")
@@ -366,8 +390,8 @@ class CameraAgent:
         declared = []
         try:
             if self.video is None:
-                declared.append(session.declare_subscriber(
-                    keys.sensor(site, me), lambda s: self._frames.put(s.payload.to_bytes())))
+                declared.append(session.declare_subscriber(keys.sensor(site, me),
+                                                           self._on_sensor))
             declared += [
                 session.declare_subscriber(keys.control(site), self._on_control),
                 *(session.declare_subscriber(keys.pose(site, d), self._on_pose)

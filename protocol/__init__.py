@@ -29,6 +29,7 @@ from protocol.frames import (
     encode_truth,
     encode_viewpoint,
     estimates_origin,
+    sensor_frame,
 )
 from protocol.messages import STATE_DIM, TrackerMessage
 from protocol.wire import (
@@ -71,6 +72,7 @@ __all__ = [
     "encode_truth",
     "encode_viewpoint",
     "estimates_origin",
+    "sensor_frame",
     "symmetric_from_upper",
     "tracker_count",
     "upper_triangle",

@@ -381,6 +381,13 @@ def estimates_origin(data: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> tuple[s
     return reader.typed("s", str), reader.typed("f", int)
 
 
+def sensor_frame(data: bytes, max_bytes: int = MAX_MESSAGE_BYTES) -> int:
+    """The frame of a sensor message from its header alone: an agent's measure, on
+    arrival, of where the sequence is (see ``camera_agent.agent.CameraAgent._horizon``);
+    raises ``ProtocolError`` like the decoders."""
+    return WireReader(data, _SENSOR.kind, _SENSOR.names, max_bytes).typed("f", int)
+
+
 def encode_control(msg: ControlMessage) -> bytes:
     return _CONTROL.pack(msg)
 

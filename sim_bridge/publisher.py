@@ -45,6 +45,10 @@ SUBSCRIBERS_WAIT_S = 10.0
 #: the run would no longer reproduce `ommatidia run`.  Agents ignore a frame they have
 #: already observed, so a resend to one that is merely slow costs only the bytes.  Well
 #: under `ommatidia up`'s 3 s neighbour deadline, so a resent frame's tracks still count.
+#: Only agents that reported the frame before (or any at frame 0) are resent:
+#: one that has just (re)joined would fuse the resent frame alone, its neighbours long
+#: done with it, and mint new ids for the people it should take back from them; it
+#: starts with the next frame instead, in step with them.
 SENSOR_RESEND_S = 1.0
 
 
@@ -169,13 +173,14 @@ def _wait_for_the_mesh(changed: threading.Condition, gone: set[str], wanted: set
 
 
 def _await_reports(changed: threading.Condition, unreported, timeout: float, stop: Stop,
-                   resend) -> set[str]:
+                   resendable: set[str] | None, resend) -> set[str]:
     """Wait up to ``timeout`` until ``unreported()`` (called holding ``changed``: the
     agents still owing this frame's report; one that dies meanwhile drops out) is empty;
-    every :data:`SENSOR_RESEND_S` without it, ``resend(agents, attempt)`` sends those
-    agents their frame again.  Returns the agents that never reported."""
+    every :data:`SENSOR_RESEND_S` without it, ``resend(agents, first)`` sends those of
+    them in ``resendable`` (None: all) their frame again.  Returns the agents that never
+    reported."""
     give_up = time.monotonic() + timeout
-    attempt = 0
+    first = True
     while True:
         with changed:
             left = give_up - time.monotonic()
@@ -185,13 +190,15 @@ def _await_reports(changed: threading.Condition, unreported, timeout: float, sto
             owing = unreported()
         if left <= SENSOR_RESEND_S:
             return owing
-        attempt += 1
-        resend(owing, attempt)
+        again = owing if resendable is None else owing & resendable
+        if again:
+            resend(again, first)
+            first = False
 
 
-def _resend(frame: int, agents: set[str], attempt: int, pubs: dict, frames_out: dict) -> None:
-    """Frame ``frame``'s sensor messages again to ``agents`` (said once a frame)."""
-    if attempt == 1:
+def _resend(frame: int, agents: set[str], first: bool, pubs: dict, frames_out: dict) -> None:
+    """Frame ``frame``'s sensor messages again to ``agents`` (said the first time)."""
+    if first:
         say(f"sim: frame {frame}: no report from {', '.join(sorted(agents))} after "
             f"{SENSOR_RESEND_S:.1f} s; sending the frame again")
     for agent in sorted(agents):
@@ -280,10 +287,10 @@ def _serve(site, world, name, cams, settings, wait_agents_s, step_timeout_s, rea
                 continue
             late = _await_reports(
                 changed, lambda: (waiting_for & live()) - reported.get(k, set()),
-                step_timeout_s, stop,
-                lambda agents, attempt: _resend(k, agents, attempt, pubs, frames_out))
+                step_timeout_s, stop, None if k == 0 else in_step,
+                lambda agents, first: _resend(k, agents, first, pubs, frames_out))
             with changed:
-                reported.pop(k, None)
+                in_step = reported.pop(k, set())
             if not late:
                 latencies.append(time.monotonic() - published)
             if late:

@@ -1,5 +1,6 @@
 """The mesh end to end: a real Zenoh router and real agent processes on loopback."""
 
+import contextlib
 import json
 import os
 import re
@@ -295,12 +296,10 @@ def test_the_first_frame_waits_for_the_cameras_subscriptions(router):
     assert len(frames) == 2
 
 
-def test_the_simulator_sends_a_frame_again_to_a_camera_that_missed_it(router):
-    # stand-ins for street-sparse's cameras report each frame they get, but the first copy
-    # of frame 0 to cam2 is "lost": the simulator hears nothing from cam2 for
-    # SENSOR_RESEND_S, sends it frame 0 again, and the sequence goes on with cam2's report
-    # (without the resend it would wait out the 30 s step timeout)
-    site = "street-sparse"
+def stand_in_cameras(router, site, lose, *sim_flags):
+    """Run `ommatidia sim SITE` against stand-ins for its cameras that report each
+    sensor frame they get, except the copies ``lose(camera, frame, copy)`` picks (copy
+    0 is the first): (what the simulator said, the frames each camera got in order)."""
     cams = [c.id for c in load_site(site).cameras]
     got = {c: [] for c in cams}
     session = open_session(MeshSettings(connect=(router,)))
@@ -310,25 +309,82 @@ def test_the_simulator_sends_a_frame_again_to_a_camera_that_missed_it(router):
         def on_sensor(cam):
             def take(sample):
                 frame = decode_sensor(sample.payload.to_bytes()).frame
-                got[cam].append(frame)
-                if (cam, got[cam]) != ("cam2", [0]):
+                if not lose(cam, frame, got[cam].count(frame)):
                     reports[cam].put(empty_report(cam, frame))
+                got[cam].append(frame)
             return take
 
         subs = [session.declare_subscriber(keys.sensor(site, c), on_sensor(c)) for c in cams]
         tokens = [session.liveliness().declare_token(keys.agent(site, a))
                   for a in (*cams, EVALUATOR_ID)]
-        said = sim_said(router, site, "--frames", "3", "--step-timeout", "30")
+        said = sim_said(router, site, *sim_flags)
         for entity in [*tokens, *subs, *reports.values()]:
             entity.undeclare()
     finally:
         session.close()
-    resent = re.findall(rf"sim: frame 0: no report from (.*) after {SENSOR_RESEND_S:.1f} s; "
-                        "sending the frame again", said)
-    assert len(resent) == 1 and "cam2" in resent[0].split(", "), said
+    return said, got
+
+
+def resent(said, frame):
+    """Who the simulator said it sent ``frame`` again."""
+    found = re.findall(rf"sim: frame {frame}: no report from (.*) after "
+                       rf"{SENSOR_RESEND_S:.1f} s; sending the frame again", said)
+    return [who.split(", ") for who in found]
+
+
+def test_the_simulator_sends_a_frame_again_to_a_camera_that_missed_it(router):
+    # the first copy of frame 0 to cam2 is "lost": the simulator hears nothing from cam2
+    # for SENSOR_RESEND_S, sends it frame 0 again, and the sequence goes on with cam2's
+    # report (without the resend it would wait out the 30 s step timeout)
+    said, got = stand_in_cameras(router, "street-sparse",
+                                 lambda cam, frame, copy: (cam, frame, copy) == ("cam2", 0, 0),
+                                 "--frames", "3", "--step-timeout", "30")
+    assert len(resent(said, 0)) == 1 and "cam2" in resent(said, 0)[0], said
     assert "going on" not in said, said
     # (a stand-in slow to answer under load may get a second copy too)
     assert got["cam2"][:2] == [0, 0] and all(sorted(set(f)) == [0, 1, 2] for f in got.values())
+
+
+def test_the_simulator_resends_only_to_a_camera_in_step(router):
+    # cam2 misses frame 0 altogether (as a camera that joins late would), then the first
+    # copy of frame 1: not having reported frame 0, it is not sent frame 1 again (its
+    # neighbours are done with it; it would track that frame alone), and it is in step
+    # again from frame 2
+    said, got = stand_in_cameras(
+        router, "street-sparse",
+        lambda cam, frame, copy: cam == "cam2" and (frame == 0 or (frame, copy) == (1, 0)),
+        "--frames", "3", "--step-timeout", "2.5")
+    assert "sim: frame 0: no report from cam2 within 2.5 s; going on" in said, said
+    assert "sim: frame 1: no report from cam2 within 2.5 s; going on" in said, said
+    assert resent(said, 1) == [] and got["cam2"].count(1) == 1, said
+    assert "frame 2: no report" not in said, said
+
+
+@contextlib.contextmanager
+def fed_camera(router, site, cam_id, *flags):
+    """A camera agent process on ``router`` that the test feeds sensor frames by hand:
+    yields (a session, the camera's sensor publisher, the frames it has reported so far,
+    the process); at the end, the run's end message after the last frame reported."""
+    cam = ommatidia("camera", site.name, "--id", cam_id, *flags,
+                    env={"OMMATIDIA_CONNECT": router})
+    reported = []
+    session = open_session(MeshSettings(connect=(router,)))
+    try:
+        wait_alive(router, site.name, [cam_id])
+        sub = session.declare_subscriber(keys.estimates(site.name, cam_id),
+                                         lambda s: reported.append(estimates_origin(
+                                             s.payload.to_bytes())[1]))
+        sensor = session.declare_publisher(keys.sensor(site.name, cam_id))
+        assert wait_for_subscribers({cam_id: sensor}, 10, Stop()) == set()
+        yield session, sensor, reported, cam
+        session.put(keys.control(site.name), encode_control(ControlMessage(
+            event="end", frames=max(reported, default=-1) + 1, seed=0)))
+        assert cam.wait(30) == 0
+        for entity in (sub, sensor):
+            entity.undeclare()
+    finally:
+        session.close()
+        stop(cam)
 
 
 def test_a_camera_observes_a_resent_frame_once_and_says_how_late_a_neighbour_was(router):
@@ -345,37 +401,69 @@ def test_a_camera_observes_a_resent_frame_once_and_says_how_late_a_neighbour_was
     truth, sensed = steps[0]
     seen = sensed[late_one]
     neighbour.observe(truth.frame, truth.time, seen.camera, seen.boxes, seen.depth, seen.features)
-    env = {"OMMATIDIA_CONNECT": router}
-    cam = ommatidia("camera", site.name, "--id", "cam1", "--deadline-ms", "50", env=env)
-    reported = []
-    session = open_session(MeshSettings(connect=(router,)))
-    try:
-        wait_alive(router, site.name, ["cam1"])
-        sub = session.declare_subscriber(keys.estimates(site.name, "cam1"),
-                                         lambda s: reported.append(estimates_origin(
-                                             s.payload.to_bytes())[1]))
-        sensor = session.declare_publisher(keys.sensor(site.name, "cam1"))
-        assert wait_for_subscribers({"cam1": sensor}, 10, Stop()) == set()
+    with fed_camera(router, site, "cam1", "--deadline-ms", "50") as (session, sensor,
+                                                                     reported, cam):
         first, second = (encode_sensor(sensor_message(sensed["cam1"])) for _, sensed in steps)
         for data in (first, first, second):
             sensor.put(data)
             time.sleep(0.3)
         session.put(keys.tracks(site.name, late_one), encode(neighbour.outgoing()))
         time.sleep(0.3)
-        session.put(keys.control(site.name),
-                    encode_control(ControlMessage(event="end", frames=2, seed=0)))
-        assert cam.wait(30) == 0, cam.stderr.read()
-        for entity in (sub, sensor):
-            entity.undeclare()
-    finally:
-        session.close()
-        stop(cam)
     assert reported == [0, 1]
     said = cam.stderr.read()
     assert f"cam1: frame 0: fused without the tracks of {late_one} (deadline 50 ms)" in said
     came = re.findall(rf"cam1: frame 0: the tracks of {late_one} came (\d+) ms after the "
                       "deadline", said)
     assert len(came) == 1 and int(came[0]) < 5000, said
+
+
+def test_a_camera_restarted_mid_sequence_fuses_its_first_frame_with_its_neighbour(router):
+    # cam1 (re)joins at frame 300: its neighbour's tracks for that frame are not "from the
+    # future" although cam1 has observed nothing yet, so it fuses them (it used to refuse
+    # them, 300 > -1 + 64, and track its first frame alone)
+    from camera_agent.manager import CameraTracker
+    site = load_site("street-sparse")
+    truth, sensed = World(site, seed=0, frames=1).step()
+    neighbour = site.neighbours_of("cam1")[0]
+    tracker = CameraTracker(neighbour, site.tracker_config(), site.sensor_noise(),
+                            site.sensor.appearance_dim)
+    seen = sensed[neighbour]
+    tracker.observe(300, truth.time, seen.camera, seen.boxes, seen.depth, seen.features)
+    first = encode_sensor(sensor_message(sensed["cam1"]).model_copy(update={"frame": 300}))
+    with fed_camera(router, site, "cam1", "--deadline-ms", "5000") as (session, sensor,
+                                                                       reported, cam):
+        sensor.put(first)
+        time.sleep(0.2)
+        session.put(keys.tracks(site.name, neighbour), encode(tracker.outgoing()))
+        give_up = time.monotonic() + 20
+        while not reported and time.monotonic() < give_up:
+            time.sleep(0.05)
+        info = next(r for r in agent_status(session, site.name, 2.0) if r["id"] == "cam1")
+    said = cam.stderr.read()
+    assert reported == [300], said
+    assert info["received"] == {neighbour: 1} and info["dropped"] == 0, said
+    assert "fused without" not in said and "dropped" not in said, said
+
+
+def test_a_realtime_camera_takes_a_neighbour_whose_frames_run_ahead(router):
+    # in real time each agent numbers its own frames (a video camera from its start):
+    # a neighbour started earlier is thousands of frames "ahead", and must be heard
+    cam = ommatidia("camera", "street-sparse", "--id", "cam1", "--realtime",
+                    env={"OMMATIDIA_CONNECT": router})
+    try:
+        wait_alive(router, "street-sparse", ["cam1"])
+        session = open_session(MeshSettings(connect=(router,)))
+        try:
+            session.put(keys.tracks("street-sparse", "cam2"),
+                        encode(TrackerMessage.empty("cam2", 5000, 200.0)))
+            time.sleep(1.0)
+            info = next(r for r in agent_status(session, "street-sparse", 2.0)
+                        if r["id"] == "cam1")
+        finally:
+            session.close()
+        assert info["received"] == {"cam2": 1} and info["dropped"] == 0
+    finally:
+        stop(cam)
 
 
 def test_up_stops_everything_when_a_child_dies(tmp_path):

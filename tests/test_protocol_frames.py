@@ -332,14 +332,17 @@ def test_random_byte_flips(kind):
         assert type(result) is type(make(3))
 
 
-def test_estimates_origin_reads_sender_and_frame_and_rejects_other_kinds():
-    from protocol import encode_estimates, encode_truth, estimates_origin
-    msg = make_estimates(3)
+def test_header_readers_read_the_frame_and_reject_other_kinds():
+    from protocol import (encode_estimates, encode_sensor, encode_truth, estimates_origin,
+                          sensor_frame)
+    msg, sensed = make_estimates(3), make_sensor(4)
     assert estimates_origin(encode_estimates(msg)) == (msg.sender, msg.frame)
-    with pytest.raises(ProtocolError, match="got truth"):
-        estimates_origin(encode_truth(make_truth(2)))
-    with pytest.raises(ProtocolError):
-        estimates_origin(b"\x00\x01")
+    assert sensor_frame(encode_sensor(sensed)) == sensed.frame
+    for read in (estimates_origin, sensor_frame):
+        with pytest.raises(ProtocolError, match="got truth"):
+            read(encode_truth(make_truth(2)))
+        with pytest.raises(ProtocolError):
+            read(b"\x00\x01")
 
 
 def test_pose_and_viewpoint_messages_round_trip_and_refuse_bad_input():
