@@ -146,6 +146,7 @@ class CameraAgent:
             self._arrived.notify_all()
 
     def _on_sensor(self, sample) -> None:
+        """Queue the frame for the loop, noting its number for :meth:`_horizon`."""
         data = sample.payload.to_bytes()
         try:
             frame = sensor_frame(data)
