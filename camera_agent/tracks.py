@@ -441,10 +441,11 @@ class TrackSet:
         1: one hit, no neighbour's tracker linked), only in the frame of it.  Coasting,
         such a tracker is one unconfirmed sighting, and a false detection would be
         reported twice."""
-        on_one = (self.hits == 1) & (self.last_frame >= 0)  # copies start at -1
-        on_one[on_one] = [len(self.lookup[k]) == 1 for k in np.flatnonzero(on_one)]
+        # coasting on one detection of its own (copies start at last_frame -1)
+        lone = (self.hits == 1) & (self.last_frame >= 0) & (self.misses > 0)
+        lone[lone] = [len(self.lookup[k]) == 1 for k in np.flatnonzero(lone)]
         return np.flatnonzero(self.confirmed & (self.misses <= self.config.report_max_misses)
-                              & ~(on_one & (self.misses > 0)))
+                              & ~lone)
 
     def measured_recently(self, idx: np.ndarray) -> np.ndarray:
         """Whether this camera's own detections updated each of trackers ``idx`` within
