@@ -57,7 +57,8 @@ class Measurements:
     R: np.ndarray        # (n, 5, 5)
     boxes: np.ndarray    # (n, 4) the detections they came from
     features: np.ndarray  # (n, D)
-    isolated: np.ndarray  # (n,) bool: box overlaps no other detection (clean appearance)
+    isolated: np.ndarray  # (n,) bool: the box overlaps no other detection's
+    unoccluded: np.ndarray  # (n,) bool: no nearer detection's box overlaps it
     detections: np.ndarray  # (n,) row of each in the frame's detections (slivers dropped)
 
     def __len__(self) -> int:
@@ -101,7 +102,8 @@ def cylinder_measurements(camera: PinholeCamera, boxes: np.ndarray, depth: np.nd
     R[:, :3, :3] = camera.rotation @ cam_cov @ camera.rotation.T
     _size_variances(R, cyl, boxes, sigma_px, sigma_d / np.maximum(depth, 1e-6))
     return Measurements(z=cyl, R=R, boxes=boxes, features=features,
-                        isolated=boxes_isolated(boxes), detections=detections)
+                        isolated=boxes_isolated(boxes),
+                        unoccluded=boxes_unoccluded(boxes, depth), detections=detections)
 
 
 def ground_plane_measurements(camera: CalibratedCamera, boxes: np.ndarray,
@@ -146,7 +148,8 @@ def ground_plane_measurements(camera: CalibratedCamera, boxes: np.ndarray,
     var_d = np.einsum("i,nij,j->n", axis_xy, R[:, :2, :2], axis_xy)
     _size_variances(R, cyl, boxes, sigma_px, np.sqrt(var_d) / np.maximum(depth, 1e-6))
     return Measurements(z=cyl, R=R, boxes=boxes, features=features,
-                        isolated=boxes_isolated(boxes), detections=detections)
+                        isolated=boxes_isolated(boxes),
+                        unoccluded=boxes_unoccluded(boxes, depth), detections=detections)
 
 
 def frame_measurements(camera: PinholeCamera | CalibratedCamera, boxes: np.ndarray,
@@ -183,19 +186,31 @@ def _size_variances(R: np.ndarray, cyl: np.ndarray, boxes: np.ndarray, sigma_px:
     R[:, 4, 4] = cyl[:, 4] ** 2 * size_rel_var + SIZE_VAR_FLOOR
 
 
-def boxes_isolated(boxes: np.ndarray) -> np.ndarray:
-    """True for boxes that overlap no other box of the frame.  An overlapped detection's
-    appearance is mixed with its occluder's, so only isolated ones feed galleries."""
-    n = len(boxes)
-    if n < 2:
-        return np.ones(n, dtype=bool)
+def _overlaps(boxes: np.ndarray) -> np.ndarray:
+    """(n, n) True where two boxes of a frame overlap (the diagonal False)."""
     x1 = np.maximum(boxes[:, None, 0], boxes[None, :, 0])
     y1 = np.maximum(boxes[:, None, 1], boxes[None, :, 1])
     x2 = np.minimum(boxes[:, None, 2], boxes[None, :, 2])
     y2 = np.minimum(boxes[:, None, 3], boxes[None, :, 3])
     overlap = (x2 > x1) & (y2 > y1)
     np.fill_diagonal(overlap, False)
-    return ~overlap.any(axis=1)
+    return overlap
+
+
+def boxes_isolated(boxes: np.ndarray) -> np.ndarray:
+    """True for boxes that overlap no other box of the frame: nobody mixes into their
+    appearance or hides their foot point, and their association is unambiguous."""
+    return ~_overlaps(boxes).any(axis=1)
+
+
+def boxes_unoccluded(boxes: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """True for boxes that no nearer detection's box overlaps (``depth`` of each box's
+    foot point along the optical axis; smaller is nearer): an occluded person's
+    appearance is mixed with their occluder's, the one in front, while the person in
+    front is seen whole however many people stand behind them (see
+    :attr:`~camera_agent.tracks.TrackerConfig.gallery_front_boxes`)."""
+    nearer = np.asarray(depth)[None, :] < np.asarray(depth)[:, None]
+    return ~(_overlaps(boxes) & nearer).any(axis=1)
 
 
 def full_measurement(z5: np.ndarray, R5: np.ndarray, velocity: np.ndarray,

@@ -67,6 +67,18 @@ class TrackerConfig:
     #: as in the paper, trackers confirm on their own detections only (see
     #: ``services.replay.REPLAY_TRACKER`` for where it is on).
     announce_tentative: bool = False
+    #: Which of a camera's own detections feed galleries (and count as seen clearly by
+    #: the geometric-only pass): off, boxes that overlap no other; on, also overlapped
+    #: boxes that no nearer detection's box covers (the front person of a group, whose
+    #: feature is their own).  On gives a crowd's trackers galleries sooner, for the
+    #: manager to link neighbours' trackers by, at the price of features from boxes
+    #: whose association is less sure (a person passing behind another may be taken
+    #: for the one in front).  Measured: with it on, the street sequences (500 frames)
+    #: lost IDF1 (collaborative, seeds 0-4: street-busy 95.8 -> 93.5, street-crowd
+    #: 88.5 -> 85.3), so it is off here; on the 10-frame MultiviewX crowd, where 45 %
+    #: of the boxes overlap another and 17 % have a nearer one over them, it pays (see
+    #: ``services.replay.REPLAY_TRACKER``).
+    gallery_front_boxes: bool = False
 
 
 #: A tracker set's local ids start at LIFE_ID_BLOCK per frame of the first frame it
@@ -321,7 +333,7 @@ class TrackSet:
         self.last_xy[rows] = meas.z[cols, :2]
         self.last_time[rows] = self.time
         self.last_frame[rows] = self.frame
-        clean = meas.isolated[cols]
+        clean = self._clean_appearance(meas)[cols]
         rows, cols = rows[clean], cols[clean]
         if len(rows) == 0:
             return
@@ -354,8 +366,14 @@ class TrackSet:
         x = np.concatenate([z5, np.zeros((len(idx), 2))], axis=1)
         new = self.add(x, self.initial_covariance(R5), confirmed=False,
                        last_xy=z5[:, :2].copy(), last_time=self.time)
-        self.add_features(new[meas.isolated[idx]], meas.features[idx][meas.isolated[idx]])
+        clean = self._clean_appearance(meas)[idx]
+        self.add_features(new[clean], meas.features[idx][clean])
         return new
+
+    def _clean_appearance(self, meas: Measurements) -> np.ndarray:
+        """The measurements whose features may feed galleries (see
+        :attr:`TrackerConfig.gallery_front_boxes`)."""
+        return meas.unoccluded if self.config.gallery_front_boxes else meas.isolated
 
     def update(self, contributions: Contributions, disagreement: np.ndarray | None = None
                ) -> None:

@@ -52,9 +52,15 @@ DEFAULT_FPS = 10.0
 #:   settings (10 and 20 frames: 65.3, 65.1), so this is a measurement, not a sharp
 #:   optimum.
 #:
+#: * galleries fed by the front box of a group too (``gallery_front_boxes``): IDF1
+#:   71.3 against 70.1 (MOTA 73.2 against 73.1; IoU 0.3: 76.9 against 75.9).  Small
+#:   beside the spread above, but of the sign it has on the MultiviewX crowd and on a
+#:   real image: the person in front of a group is seen whole, their histogram theirs.
+#:
 #: The appearance gate (0.55 -> 0.7) changed nothing; the acceleration noise (1 -> 0.5
 #: or 2 m/s^2) lowered IDF1 by 5 to 11 points.
-VIDEO_TRACKER = TrackerConfig(confirm_hits=3, report_max_misses=2, max_misses=15)
+VIDEO_TRACKER = TrackerConfig(confirm_hits=3, report_max_misses=2, max_misses=15,
+                              gallery_front_boxes=True)
 #: The box corners' pixel noise, a fraction of the box height, as in the simulator
 #: (0.03 gave 72.9 / 60.6, 0.1 gave 71.1 / 70.9: it trades MOTA for IDF1).
 VIDEO_NOISE = SensorNoise(box_noise_frac=0.05)

@@ -75,17 +75,17 @@ ANNOTATION_RATE_HZ = 2.0
 TUNED_RATE_HZ = 4.0
 #: The tracker of calibrated cameras without depth: the simulator's defaults
 #: (:class:`TrackerConfig`, tuned on depth cameras) but for the association's gates,
-#: the merge of duplicates, the first frame, the report window and the manager's links,
-#: which ground positions from foot points defeat.  Along the ray a far person's foot
+#: the merge of duplicates, the first frame, the report window, the manager's links and
+#: the galleries, which ground positions from foot points and a crowd defeat.  Along the ray a far person's foot
 #: point is metres uncertain (R of 0.5-1 m std) and at 2 fps the velocities are as
 #: noisy, so in a crowd geometry alone cannot tell people apart and appearance has to.
 #: The synthetic re-ID features put two views of one person 0.1-0.35 apart (gallery
 #: cosine distance), two people ~0.6.  Measured on the MultiviewX sample, network
-#: ground MOTA over seeds 0-9 (centralized in brackets): this config 80.1 (85.8; seeds
-#: 10-29, not used to choose: 80.6 (85.7)), the defaults 19.9 (66.7).  Chosen on seeds
+#: ground MOTA over seeds 0-9 (centralized in brackets): this config 83.3 (87.0; seeds
+#: 10-29, not used to choose: 83.8 (87.6)), the defaults 19.9 (66.7).  Chosen on seeds
 #: 0-9 of the one 10-frame sample, so they may fit it (the full WILDTRACK release is not
 #: here to check).  Each change undone alone, the rest kept (the first ones measured
-#: from 64.8 (80.9), before the last three):
+#: from 64.8 (80.9), before the last four):
 #:
 #: * local association's appearance gate 0.4, not the paper's 0.55 (too near the
 #:   distance between two people): 0.55 gives 51.2 (65.9); 0.3 and 0.5 were worse too;
@@ -131,14 +131,26 @@ TUNED_RATE_HZ = 4.0
 #:   floor ~7).  A false detection is then reported, but only in its own frame
 #:   (``TrackSet.reportable``).  Keeping two hits but letting a tentative tracker
 #:   outlive one miss gave 76.7 against 76.9 (before the report rule and the 0.25 m
-#:   links).
+#:   links);
+#: * then galleries fed by the front box of a group too (``gallery_front_boxes``), not
+#:   only by boxes that overlap no other: 80.1 (85.8) without.  45 % of the sample's
+#:   boxes overlap another, so most of the crowd's trackers had no gallery, and the
+#:   manager linked neighbours' trackers on position alone, within 1.5 m, where a crowd
+#:   holds several people: at first contact a camera's tracker took a neighbour's
+#:   tracker of the person beside it, the two shared an id, and when the link broke the
+#:   id was left on two people (each camera then refuses the other's id for its own
+#:   copy, so one person is reported under two ids).  False positives 36.9 -> 31.3 a
+#:   seed, misses 38.8 -> 34.5, switches 10.5 -> 6.5; the annotated boxes 89.6 ->
+#:   95.6.  Measured with it on, the earlier
+#:   choices still hold (local gate 0.45: 82.6; the manager's gate 0.4: 83.3, 2 m: 82.9;
+#:   the geometric-only pass at 3 sigma: 77.7).
 #:
-#: The annotated boxes as perfect detections: 82.9 with the defaults, 89.6 with this.
+#: The annotated boxes as perfect detections: 82.9 with the defaults, 95.6 with this.
 REPLAY_TRACKER = replace(TrackerConfig(), dtm_appearance_gate=0.5, merge_gate=3.0,
                          merge_velocity=3.0, lda_appearance_gate=0.4,
                          lda_geometric_only_gate=0.0, announce_tentative=True,
                          report_max_misses=2, link_break_m=0.25, dtm_gate_m=1.5,
-                         confirm_hits=1)
+                         confirm_hits=1, gallery_front_boxes=True)
 #: Both datasets' images.
 IMAGE_SIZE = (1920, 1080)
 MIN_SHARED_GROUND_M2 = 4.0

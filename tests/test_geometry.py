@@ -5,7 +5,9 @@ import pytest
 
 from camera_agent.geometry import PinholeCamera, rotation_from_yaw_pitch
 from camera_agent.manager import CameraTracker
-from camera_agent.measurement import SensorNoise, boxes_isolated, cylinder_measurements
+from camera_agent.measurement import (SensorNoise, boxes_isolated, boxes_unoccluded,
+                                      cylinder_measurements)
+from camera_agent.tracks import TrackerConfig
 
 
 def level_camera(yaw_deg=0.0, pitch_deg=0.0, position=(0.0, 0.0, 0.0)):
@@ -101,3 +103,33 @@ def test_a_box_clipped_to_a_sliver_is_dropped_not_fatal():
 def test_isolated_boxes():
     boxes = np.array([[0, 0, 10, 10], [5, 5, 15, 15], [100, 0, 110, 10]], float)
     np.testing.assert_array_equal(boxes_isolated(boxes), [False, False, True])
+
+
+def test_unoccluded_boxes_are_those_no_nearer_box_overlaps():
+    # a group of three (the front one at 5 m overlaps both behind it, which overlap each
+    # other too: 7 m over 9 m), and a lone box
+    boxes = np.array([[0, 0, 10, 30], [5, 0, 15, 20], [12, 0, 22, 15], [100, 0, 110, 10]],
+                     float)
+    depth = np.array([5.0, 7.0, 9.0, 30.0])
+    np.testing.assert_array_equal(boxes_unoccluded(boxes, depth), [True, False, False, True])
+    # the third box overlaps only the second: with the second farther, it is in front
+    np.testing.assert_array_equal(boxes_unoccluded(boxes, np.array([5.0, 9.0, 7.0, 30.0])),
+                                  [True, False, True, True])
+    np.testing.assert_array_equal(boxes_unoccluded(boxes[:0], depth[:0]), [])
+
+
+@pytest.mark.parametrize("front_boxes", [False, True])
+def test_galleries_take_the_front_box_of_a_group_only_when_asked(front_boxes):
+    """``TrackerConfig.gallery_front_boxes``: the nearer of two overlapping people feeds
+    its tracker's gallery; the one behind it (appearance mixed with the front one's)
+    never does; with the switch off neither does."""
+    cam = level_camera(position=(0.0, 0.0, 4.0))
+    base = np.array([[8.0, 0.0, 0.0], [12.0, 0.3, 0.0], [10.0, 6.0, 0.0]])
+    boxes, depth = cam.cylinder_boxes(base, np.full(3, 0.6), np.full(3, 1.8))
+    assert not boxes_isolated(boxes)[:2].any() and boxes_isolated(boxes)[2]
+    feats = np.eye(3, 8, dtype=np.float32)
+    tr = CameraTracker("a", TrackerConfig(gallery_front_boxes=front_boxes), feature_dim=8)
+    tr.observe(0, 0.0, cam, boxes, depth, feats)
+    galleried = {int(np.argmax(tr.tracks.gallery[k][tr.tracks.gallery_valid[k]][0]))
+                 for k in np.flatnonzero(tr.tracks.gallery_valid.any(axis=1))}
+    assert galleried == ({0, 2} if front_boxes else {2})

@@ -5,14 +5,15 @@ extrinsics, centimetres, a shifted grid), people outside every view, and bad inp
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from camera_agent.tracks import TrackerConfig
-from services.replay import (ANNOTATION_RATE_HZ, Grid, ReplayError, read_wildtrack, replay,
-                             tracker_config_at)
+from services.replay import (ANNOTATION_RATE_HZ, REPLAY_TRACKER, Grid, ReplayError,
+                             read_wildtrack, replay, tracker_config_at)
 
 from shared_data import data_root
 
@@ -57,19 +58,19 @@ def test_cli_replay_prints_the_table_and_writes_the_json(sample_replay):
     for key in ("mota", "idf1", "motp", "fp", "fn", "idsw"):
         assert key in ground and key in data["tracking"]["image_plane"]["median"]
     assert set(data["tracking"]["image_plane"]["per_camera"]) == set(data["cameras"])
-    # what the run measures today (see the target below): far above chance, so that a
-    # break in the calibration, the measurements or the graph shows
-    assert ground["mota"] > 68 and ground["idf1"] > 80 and ground["motp"] > 60
+    # the target is checked below; these say a break in the calibration, the
+    # measurements or the graph from a tracker that merely misses it
+    assert ground["idf1"] > 85 and ground["motp"] > 70
     # the centralized filter on the same detections: what the sensor model leaves to
-    # track (seed 0: MOTA 87.6), apart from what the distributed manager loses
+    # track (seed 0: MOTA 88.7), apart from what the distributed manager loses
     central = data["tracking"]["ground_plane_centralized"]
     assert "centralized" in res.stdout and central["num_gt"] == 434
-    assert central["mota"] > 75 and central["idf1"] > 80
+    assert central["mota"] > 80 and central["idf1"] > 85
 
 
 def test_the_replay_tracker_beats_the_depth_cameras_defaults():
     """REPLAY_TRACKER (see there) against the simulator's defaults on the same
-    detections (seed 0: 77.9 against 21.4)."""
+    detections (seed 0: 81.6 against 21.4)."""
     dataset = read_wildtrack(SAMPLE)
     defaults = replay(dataset, Grid(), config=tracker_config_at(ANNOTATION_RATE_HZ,
                                                                 TrackerConfig()))
@@ -80,23 +81,32 @@ def test_the_replay_tracker_beats_the_depth_cameras_defaults():
 
 
 def test_the_mean_over_sensor_seeds_reaches_the_target_mota():
-    """The issue's target as the tracker's expected score: the sample has 10 frames, so
-    one seed of the sensor model's misses, noise and false positives moves the MOTA by
-    +-5 (74-87 over seeds 0-9; 30 seeds: mean 80.4, centralized 85.7)."""
+    """The issue's target as the tracker's expected score, not one lucky seed: the
+    sample has 10 frames, so one seed of the sensor model's misses, noise and false
+    positives moves the MOTA by +-5 (30 seeds: 78.6-89.4, mean 83.6, centralized
+    87.4)."""
     dataset = read_wildtrack(SAMPLE)
     runs = [replay(dataset, Grid(), seed=seed).metrics for seed in range(30)]
     network = np.mean([r["ground_plane"]["mota"] for r in runs])
     central = np.mean([r["ground_plane_centralized"]["mota"] for r in runs])
-    assert network >= TARGET_MOTA, (network, central)
+    assert network >= TARGET_MOTA + 2, (network, central)
 
 
-@pytest.mark.xfail(strict=True, reason="one run (seed 0, the command's default) is "
-                   "below the target though the mean over seeds reaches it (the test "
-                   "above): 77.9, where the centralized filter on the same detections "
-                   "scores 87.6.  The network still reports some people under two ids, "
-                   "where a camera's copy of a neighbour's tracker and its own are not "
-                   "merged, and its trackers swap people in the crowd more often")
+def test_galleries_from_the_front_boxes_of_groups_pay_on_the_crowd():
+    """``gallery_front_boxes`` (REPLAY_TRACKER's, measured there): without it many of
+    the crowd's trackers have no gallery, and the manager links neighbours' trackers on
+    position alone (seed 0: 81.6 against 77.9)."""
+    dataset = read_wildtrack(SAMPLE)
+    without = replace(REPLAY_TRACKER, gallery_front_boxes=False)
+    ours = replay(dataset, Grid()).metrics["ground_plane"]
+    theirs = replay(dataset, Grid(), config=tracker_config_at(ANNOTATION_RATE_HZ, without)
+                    ).metrics["ground_plane"]
+    assert ours["mota"] > theirs["mota"] + 2 and ours["fp"] < theirs["fp"]
+
+
 def test_cli_replay_reaches_the_target_mota(sample_replay):
+    """The issue's target on the command's default run (seed 0: 81.6; centralized
+    88.7)."""
     res, path = sample_replay
     assert res.returncode == 0, res.stderr
     assert json.loads(path.read_text())["tracking"]["ground_plane"]["mota"] >= TARGET_MOTA
@@ -105,15 +115,15 @@ def test_cli_replay_reaches_the_target_mota(sample_replay):
 def test_cli_replay_of_perfect_detections_reaches_the_target_mota(tmp_path):
     """The annotated boxes as the detector (every box, exact, clean features): what the
     calibration, the ground-plane measurements and the distributed tracker do without
-    the sensor model's misses and noise (MOTA 89.6, IDF1 93.5)."""
+    the sensor model's misses and noise (MOTA 95.6, IDF1 96.2)."""
     res = _ommatidia("replay", str(SAMPLE), "--detector", "annotations", "--json",
                      str(tmp_path / "m.json"), "--quiet", cwd=tmp_path)
     assert res.returncode == 0, res.stderr
     data = json.loads((tmp_path / "m.json").read_text())
     assert data["detector"] == "annotations"
     ground = data["tracking"]["ground_plane"]
-    assert ground["mota"] >= 85 and ground["idf1"] >= 90
-    assert data["tracking"]["image_plane"]["median"]["mota"] >= 80
+    assert ground["mota"] >= 90 and ground["idf1"] >= 93
+    assert data["tracking"]["image_plane"]["median"]["mota"] >= 90
 
 
 def test_cli_replay_bad_inputs_name_what_is_wrong(tmp_path):

@@ -157,10 +157,11 @@ count = 2
 
 def test_tracker_overrides(tmp_path):
     path = write(tmp_path, "t.toml", 'base = "street"\n[tracker]\nmax_misses = 12\nlda_gate = 4.5\n'
-                 'announce_tentative = true\n')
+                 'announce_tentative = true\ngallery_front_boxes = true\n')
     cfg = load_site(path).tracker_config()
     assert cfg.max_misses == 12 and isinstance(cfg.max_misses, int)
     assert cfg.lda_gate == 4.5 and cfg.announce_tentative is True
+    assert cfg.gallery_front_boxes is True
     assert load_site("street").tracker_config().max_misses == 30
 
 
