@@ -67,10 +67,10 @@ class TrackerConfig:
     #: as in the paper, trackers confirm on their own detections only (see
     #: ``services.replay.REPLAY_TRACKER`` for where it is on).
     announce_tentative: bool = False
-    #: Which of a camera's own detections feed galleries (and count as seen clearly by
-    #: the geometric-only pass): off, boxes that overlap no other; on, also overlapped
-    #: boxes that no nearer detection's box covers (the front person of a group, whose
-    #: feature is their own).  On gives a crowd's trackers galleries sooner, for the
+    #: Which of a camera's own detections feed galleries: off, boxes that overlap no
+    #: other; on, also overlapped boxes that no nearer detection's box covers (the front
+    #: person of a group, whose feature is their own).  The geometric-only pass still
+    #: treats every overlapped box as one the appearance gate may misjudge.  On gives a crowd's trackers galleries sooner, for the
     #: manager to link neighbours' trackers by, at the price of features from boxes
     #: whose association is less sure (a person passing behind another may be taken
     #: for the one in front).  Measured: with it on, the street sequences (500 frames)
@@ -283,7 +283,8 @@ class TrackSet:
         # A second pass on geometry alone (tighter gate) gives confirmed trackers that
         # found nothing the detections the appearance gate refused for a reason other
         # than a different person, rather than letting them start a duplicate: an
-        # overlapped box (occlusion mixes its appearance with the occluder's), a
+        # overlapped box (occlusion mixes its appearance with the occluder's, and even
+        # the front one of a group may have been matched to the wrong person), a
         # tracker followed without a gap (the person turned: another view of them), or
         # one whose gallery came from a neighbour.  An isolated detection against the
         # own views of a tracker that lost its person is not overruled: that is how a

@@ -76,9 +76,10 @@ TUNED_RATE_HZ = 4.0
 #: The tracker of calibrated cameras without depth: the simulator's defaults
 #: (:class:`TrackerConfig`, tuned on depth cameras) but for the association's gates,
 #: the merge of duplicates, the first frame, the report window, the manager's links and
-#: the galleries, which ground positions from foot points and a crowd defeat.  Along the ray a far person's foot
-#: point is metres uncertain (R of 0.5-1 m std) and at 2 fps the velocities are as
-#: noisy, so in a crowd geometry alone cannot tell people apart and appearance has to.
+#: the galleries, which ground positions from foot points and a crowd defeat.  Along
+#: the ray a far person's foot point is metres uncertain (R of 0.5-1 m std) and at 2 fps
+#: the velocities are as noisy, so in a crowd geometry alone cannot tell people apart
+#: and appearance has to.
 #: The synthetic re-ID features put two views of one person 0.1-0.35 apart (gallery
 #: cosine distance), two people ~0.6.  Measured on the MultiviewX sample, network
 #: ground MOTA over seeds 0-9 (centralized in brackets): this config 83.3 (87.0; seeds
@@ -134,16 +135,15 @@ TUNED_RATE_HZ = 4.0
 #:   links);
 #: * then galleries fed by the front box of a group too (``gallery_front_boxes``), not
 #:   only by boxes that overlap no other: 80.1 (85.8) without.  45 % of the sample's
-#:   boxes overlap another, so most of the crowd's trackers had no gallery, and the
+#:   boxes overlap another, so many of the crowd's trackers had no gallery, and the
 #:   manager linked neighbours' trackers on position alone, within 1.5 m, where a crowd
 #:   holds several people: at first contact a camera's tracker took a neighbour's
 #:   tracker of the person beside it, the two shared an id, and when the link broke the
 #:   id was left on two people (each camera then refuses the other's id for its own
 #:   copy, so one person is reported under two ids).  False positives 36.9 -> 31.3 a
 #:   seed, misses 38.8 -> 34.5, switches 10.5 -> 6.5; the annotated boxes 89.6 ->
-#:   95.6.  Measured with it on, the earlier
-#:   choices still hold (local gate 0.45: 82.6; the manager's gate 0.4: 83.3, 2 m: 82.9;
-#:   the geometric-only pass at 3 sigma: 77.7).
+#:   95.6.  Measured with it on, the earlier choices still hold (local gate 0.45: 82.6;
+#:   the manager's gate 0.4: 83.3, 2 m: 82.9; the geometric-only pass at 3 sigma: 77.7).
 #:
 #: The annotated boxes as perfect detections: 82.9 with the defaults, 95.6 with this.
 REPLAY_TRACKER = replace(TrackerConfig(), dtm_appearance_gate=0.5, merge_gate=3.0,
