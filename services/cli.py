@@ -18,6 +18,7 @@ from .export import TrackFileError
 from .mesh import MeshError
 from .pipeline import MODES, RunRecord, run_scene
 from .replay import ReplayError
+from .report import ReportError
 
 DEFAULT_SCENE = "street-busy"
 #: train-policy's DAgger rounds and PPO steps after cloning: those of the shipped weights.
@@ -372,7 +373,10 @@ def cmd_video(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from .report import SEQUENCES, main_report
+    from .report import SEQUENCES, main_report, read_results, tables
+    if args.tables_from:
+        print(tables(read_results(args.tables_from.split(","))))
+        return 0
     scenes = args.scenes.split(",") if args.scenes else SEQUENCES
     for scene in scenes:
         load_site(scene)  # fail early, before hours of work, on a bad name
@@ -418,6 +422,25 @@ def _pair(flag: str):
         return x, y
     parse.__name__ = flag
     return parse
+
+
+def _seed_list(text: str) -> tuple[int, ...]:
+    """Seeds as ``A-B`` (inclusive), ``A,B,C`` or a count ``N`` (seeds 0 to N-1)."""
+    try:
+        if "-" in text:
+            first, last = (int(v) for v in text.split("-"))
+            seeds = tuple(range(first, last + 1))
+        elif "," in text:
+            seeds = tuple(int(v) for v in text.split(","))
+        else:
+            seeds = tuple(range(int(text)))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected seeds as A-B, A,B,C or a count N, got {text!r}") from None
+    if not seeds or min(seeds) < 0:
+        raise argparse.ArgumentTypeError(f"expected at least one seed, none negative, "
+                                         f"got {text!r}")
+    return seeds
 
 
 def _positive_float(text: str) -> float:
@@ -761,10 +784,15 @@ def build_parser() -> argparse.ArgumentParser:
     rp.set_defaults(func=cmd_replay)
 
     rep = sub.add_parser("report", help="all sequences x modes x seeds, mean, as a table")
-    rep.add_argument("--seeds", type=_positive, default=5)
+    rep.add_argument("--seeds", type=_seed_list, default=tuple(range(10)), metavar="SEEDS",
+                     help="A-B, A,B,C or a count N (seeds 0..N-1); default 0-9: 0-4 are "
+                          "the development seeds, 5-9 held out")
     rep.add_argument("--jobs", type=_positive, default=2)
     rep.add_argument("--scenes", help="comma-separated scene names (default: the six)")
     rep.add_argument("--json", metavar="PATH", help="write every run's metrics as JSON")
+    rep.add_argument("--tables-from", metavar="PATH[,PATH...]",
+                     help="run nothing: print the tables of the runs saved by earlier "
+                          "--json reports (several files are pooled)")
     rep.add_argument("--drones", type=_integer_at_least(0), default=0, metavar="N",
                      help="also run collaborative with N drones flying, on the scenes "
                           "that have them")
@@ -840,9 +868,11 @@ def main(argv: list[str] | None = None) -> int:
     except MeshError as err:
         print(f"ommatidia: {err}", file=sys.stderr)
         return 1
-    except (PolicyError, CalibrationError, ReplayError, VideoError, TrackFileError) as err:
+    except (PolicyError, CalibrationError, ReplayError, VideoError, TrackFileError,
+            ReportError) as err:
         # VideoError, TrackFileError: a file of `ommatidia video` (video, model, ground
-        # truth, output) that cannot be used
+        # truth, output) that cannot be used; ReportError: a saved report that cannot
+        # be read back
         print(f"ommatidia: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -1,14 +1,16 @@
-"""`ommatidia report`: every sequence x mode x seed, averaged, next to the paper.
+"""`ommatidia report`: every sequence x mode x seed, with its spread, next to the paper.
 
 The paper's Table 2 (its full system, with drones) and Fig. 4 (static collaborative vs
-single view) are what we compare against.  Runs are independent processes' worth of
-work, so they are spread over a process pool.
+single view) are what we compare against.  Every cell is the mean over the seeds with
+the lowest and highest seed beside it: a mean of a few seeds hides a bad one.  Seeds
+0-4 are the development seeds (every tracker setting was chosen on them), 5-9 held out;
+the default runs both, so the table shows whether the choices carry over.  Runs are
+independent processes' worth of work, so they are spread over a process pool.
 """
 
 from __future__ import annotations
 
 import json
-import sys
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
@@ -21,6 +23,10 @@ from .pipeline import MODES, run_scene
 
 SEQUENCES = ("street-sparse", "street-medium", "street-busy",
              "font-sparse", "font-medium", "font-busy")
+#: Built-ins beyond the paper's six, in the order the tables list them.
+EXTRA_SEQUENCES = ("street-crowd", "street-busy-mismatched")
+#: The report's default seeds: 0-4 development, 5-9 held out (see the module docstring).
+DEFAULT_SEEDS = tuple(range(10))
 
 #: Table 2 of the paper: MOTA, IDF1, MOTP (image plane, median over cameras).
 PAPER_TABLE2 = {
@@ -88,16 +94,80 @@ def run_grid(scenes, modes, seeds, jobs: int = 2, progress=None, drones: int = 0
     return [done[k] for k in sorted(done)], failures
 
 
+#: The tracking columns of a summary row: image-plane median, then ground plane.
+COLUMNS = ("mota", "idf1", "motp", "ground mota", "ground idf1", "ground motp")
+
+
+def _tracking_row(result: dict) -> list[float]:
+    img = result["tracking"]["image_plane"]["median"]
+    gnd = result["tracking"]["ground_plane"]
+    return [img["mota"], img["idf1"], img["motp"], gnd["mota"], gnd["idf1"], gnd["motp"]]
+
+
+def spread(values) -> dict:
+    """Mean, lowest and highest over the seeds (per column) and how many runs."""
+    v = np.asarray(values, dtype=float)
+    return {"mean": v.mean(axis=0).tolist(), "min": v.min(axis=0).tolist(),
+            "max": v.max(axis=0).tolist(), "runs": len(v)}
+
+
 def summarize(results: list[dict]) -> dict:
-    """Mean over seeds per (scene, mode) of the image-plane median and ground plane."""
+    """Per (scene, row): :func:`spread` of the image-plane median and the ground plane
+    (:data:`COLUMNS`) over the seeds."""
     table: dict = {}
     for r in results:
-        key = (r["scene"], _label_of(r))
-        img = r["tracking"]["image_plane"]["median"]
-        gnd = r["tracking"]["ground_plane"]
-        table.setdefault(key, []).append(
-            [img["mota"], img["idf1"], img["motp"], gnd["mota"], gnd["idf1"], gnd["motp"]])
-    return {k: np.mean(v, axis=0).tolist() + [len(v)] for k, v in table.items()}
+        table.setdefault((r["scene"], _label_of(r)), []).append(_tracking_row(r))
+    return {k: spread(v) for k, v in table.items()}
+
+
+def _paired(results: list[dict], row: str, other: str):
+    """(scene, run of ``row``, run of ``other``) for every seed that has both."""
+    runs = {(r["scene"], _label_of(r), r["seed"]): r for r in results}
+    for (scene, label, seed), r in runs.items():
+        if label == row and (scene, other, seed) in runs:
+            yield scene, r, runs[(scene, other, seed)]
+
+
+def summarize_ratios(results: list[dict], row: str = "collaborative",
+                     bound: str = "centralized") -> dict:
+    """Per scene: :func:`spread` over the seeds of ``row``'s ground MOTA and IDF1 as a
+    percentage of ``bound``'s on the same seed (same detections), for every ground rule
+    the runs report (``ground_plane`` and, where present, ``ground_plane_raw``)."""
+    table: dict = {}
+    for scene, r, other in _paired(results, row, bound):
+        for rule in ("ground_plane", "ground_plane_raw"):
+            if rule in r["tracking"] and rule in other["tracking"]:
+                ours, theirs = r["tracking"][rule], other["tracking"][rule]
+                table.setdefault((scene, rule), []).append(
+                    [_percent(ours[m], theirs[m]) for m in ("mota", "idf1")])
+    return {k: spread(v) for k, v in table.items()}
+
+
+def summarize_gains(results: list[dict], row: str = "collaborative",
+                    baseline: str = "single-view") -> dict:
+    """Per scene: :func:`spread` over the seeds of ``row``'s image-plane MOTA and IDF1
+    minus ``baseline``'s on the same seed (the paper's Fig. 4: collaboration against
+    single view)."""
+    table: dict = {}
+    for scene, r, other in _paired(results, row, baseline):
+        ours, theirs = _tracking_row(r), _tracking_row(other)
+        table.setdefault(scene, []).append([ours[0] - theirs[0], ours[1] - theirs[1]])
+    return {k: spread(v) for k, v in table.items()}
+
+
+def _percent(ours: float, theirs: float) -> float:
+    return 100.0 * ours / theirs if theirs else float("nan")
+
+
+def _cell(summary_row: dict, i: int) -> str:
+    """'mean (min-max)', or the mean alone for a single run."""
+    mean, lo, hi = summary_row["mean"][i], summary_row["min"][i], summary_row["max"][i]
+    return f"{mean:.1f}" if summary_row["runs"] == 1 else f"{mean:.1f} ({lo:.1f}-{hi:.1f})"
+
+
+def _scene_order(scenes) -> list[str]:
+    known = SEQUENCES + EXTRA_SEQUENCES
+    return sorted(scenes, key=lambda s: (known.index(s) if s in known else len(known), s))
 
 
 def row_label(mode: str, drones: int, policy: str = "") -> str:
@@ -112,8 +182,9 @@ def _label_of(result: dict) -> str:
 
 
 def summarize_classification(results: list[dict]) -> dict:
-    """Per (scene, row): mean TC, mean P, mean time to classify everybody over the runs
-    that got there, how many did, and how many runs."""
+    """Per (scene, row): :func:`spread` of (TC, P) over the runs, the mean time to
+    classify everybody over the runs that got there (None if none did) and how many
+    did."""
     table: dict = {}
     for r in results:
         c = r.get("classification")
@@ -123,8 +194,8 @@ def summarize_classification(results: list[dict]) -> dict:
     out = {}
     for key, rows in table.items():
         times = [t for _, _, t in rows if t is not None]
-        out[key] = (float(np.mean([r[0] for r in rows])), float(np.mean([r[1] for r in rows])),
-                    float(np.mean(times)) if times else None, len(times), len(rows))
+        out[key] = spread([(tc, p) for tc, p, _ in rows]) | {
+            "time_to_all_s": float(np.mean(times)) if times else None, "reached": len(times)}
     return out
 
 
@@ -132,23 +203,26 @@ def classification_markdown(summary: dict) -> str:
     """TC / P table (Table 1 and Table 2's classification columns) beside the paper's."""
     if not summary:
         return ""
-    scenes = sorted({k[0] for k in summary}, key=lambda s: (SEQUENCES + (s,)).index(s))
-    lines = ["| sequence | cameras | TC | P | time to all (s) | runs all classified | "
-             "paper TC / P (MC) | paper TC / P (SC) |", "|---|---|---|---|---|---|---|---|"]
+    scenes = _scene_order({k[0] for k in summary})
+    lines = ["| sequence | cameras | seeds | TC | P | time to all (s) | runs all classified | "
+             "paper TC / P (MC) | paper TC / P (SC) |", "|---|---|---|---|---|---|---|---|---|"]
     for s in scenes:
         for label in sorted(k[1] for k in summary if k[0] == s):
-            tc, p, t, reached, runs = summary[(s, label)]
+            v = summary[(s, label)]
+            t = v["time_to_all_s"]
             mc = " / ".join(f"{x:.1f}" for x in PAPER_TC_P[s]) if s in PAPER_TC_P else ""
             sc = " / ".join(f"{x:.1f}" for x in PAPER_TABLE1_SC[s]) if s in PAPER_TABLE1_SC else ""
-            lines.append(f"| {s} | {label} | {tc:.1f} | {p:.1f} | "
-                         f"{'' if t is None else f'{t:.1f}'} | {reached} / {runs} | {mc} | {sc} |")
+            lines.append(f"| {s} | {label} | {v['runs']} | {_cell(v, 0)} | {_cell(v, 1)} | "
+                         f"{'' if t is None else f'{t:.1f}'} | {v['reached']} / {v['runs']} | "
+                         f"{mc} | {sc} |")
     return "\n".join(lines)
 
 
 def markdown(summary: dict) -> str:
-    scenes = sorted({k[0] for k in summary}, key=lambda s: (SEQUENCES + (s,)).index(s))
-    lines = ["| sequence | mode | MOTA | IDF1 | MOTP | ground MOTA | ground IDF1 | paper MOTA / IDF1 / MOTP |",
-             "|---|---|---|---|---|---|---|---|"]
+    """The tracking table: each cell the mean over seeds and its range."""
+    scenes = _scene_order({k[0] for k in summary})
+    lines = ["| sequence | mode | seeds | MOTA | IDF1 | MOTP | ground MOTA | ground IDF1 | "
+             "paper MOTA / IDF1 / MOTP |", "|---|---|---|---|---|---|---|---|---|"]
     labels = list(MODES) + sorted({k[1] for k in summary} - set(MODES))
     for s in scenes:
         for m in labels:
@@ -157,15 +231,47 @@ def markdown(summary: dict) -> str:
             v = summary[(s, m)]
             paper = PAPER_TABLE2.get(s) if m == "collaborative" else None
             ptxt = " / ".join(f"{x:.1f}" for x in paper) if paper else ""
-            lines.append(f"| {s} | {m} | {v[0]:.1f} | {v[1]:.1f} | {v[2]:.1f} | {v[3]:.1f} | "
-                         f"{v[4]:.1f} | {ptxt} |")
+            cells = " | ".join(_cell(v, i) for i in (0, 1, 2, 3, 4))
+            lines.append(f"| {s} | {m} | {v['runs']} | {cells} | {ptxt} |")
     return "\n".join(lines)
 
 
-def main_report(seeds: int, jobs: int, json_path: str | None, scenes=SEQUENCES,
-                drones: int = 0, policies=(DEFAULT_POLICY,), static_baseline: bool = False
-                ) -> tuple[str, bool]:
-    """The results table (and the failed runs, if any) and whether every run succeeded."""
+def gains_markdown(gains: dict) -> str:
+    """Collaborative minus single view in the image plane (Fig. 4)."""
+    if not gains:
+        return ""
+    lines = ["| sequence | seeds | collaborative - single-view MOTA | "
+             "collaborative - single-view IDF1 |", "|---|---|---|---|"]
+    for s in _scene_order(gains):
+        v = gains[s]
+        lines.append(f"| {s} | {v['runs']} | {_signed_cell(v, 0)} | {_signed_cell(v, 1)} |")
+    return "\n".join(lines)
+
+
+def _signed_cell(summary_row: dict, i: int) -> str:
+    mean, lo, hi = summary_row["mean"][i], summary_row["min"][i], summary_row["max"][i]
+    return f"{mean:+.1f}" if summary_row["runs"] == 1 else f"{mean:+.1f} ({lo:+.1f} to {hi:+.1f})"
+
+
+def ratios_markdown(ratios: dict) -> str:
+    """Collaborative as a percentage of centralized on the ground, per rule."""
+    if not ratios:
+        return ""
+    lines = ["| sequence | ground rule | seeds | MOTA % of centralized | "
+             "IDF1 % of centralized |", "|---|---|---|---|---|"]
+    for s in _scene_order({k[0] for k in ratios}):
+        for rule in ("ground_plane", "ground_plane_raw"):
+            if (s, rule) in ratios:
+                v = ratios[(s, rule)]
+                lines.append(f"| {s} | {rule} | {v['runs']} | {_cell(v, 0)} | {_cell(v, 1)} |")
+    return "\n".join(lines)
+
+
+def main_report(seeds=DEFAULT_SEEDS, jobs: int = 2, json_path: str | None = None,
+                scenes=SEQUENCES, drones: int = 0, policies=(DEFAULT_POLICY,),
+                static_baseline: bool = False) -> tuple[str, bool]:
+    """The results tables (tracking, collaborative against centralized on the ground,
+    classification; the failed runs, if any) and whether every run succeeded."""
     from .cli import Progress
 
     def save(results: list[dict]) -> None:
@@ -177,19 +283,39 @@ def main_report(seeds: int, jobs: int, json_path: str | None, scenes=SEQUENCES,
         tmp.write_text(json.dumps(results, indent=1))
         tmp.replace(path)
 
-    results, failures = run_grid(scenes, MODES, range(seeds), jobs,
+    results, failures = run_grid(scenes, MODES, seeds, jobs,
                                  Progress("report", unit="runs"), drones,
                                  save if json_path else None, policies, static_baseline)
-    table = markdown(summarize(results))
-    classification = classification_markdown(summarize_classification(results))
-    if classification:
-        table += "\n\n" + classification
+    return tables(results, failures), not failures
+
+
+def read_results(paths) -> list[dict]:
+    """The runs saved by ``--json`` in each of ``paths``, pooled; a later file's run of the
+    same scene, row and seed replaces an earlier one's."""
+    pooled: dict = {}
+    for path in paths:
+        try:
+            runs = json.loads(Path(path).read_text())
+        except (OSError, ValueError) as exc:
+            raise ReportError(f"{path}: cannot read saved report runs ({exc})") from None
+        if not isinstance(runs, list) or not all(isinstance(r, dict) and "scene" in r
+                                                 and "tracking" in r for r in runs):
+            raise ReportError(f"{path}: not a list of runs as `ommatidia report --json` "
+                              f"writes them")
+        pooled.update({(r["scene"], _label_of(r), r["seed"]): r for r in runs})
+    return list(pooled.values())
+
+
+class ReportError(ValueError):
+    """A saved report file that cannot be read back."""
+
+
+def tables(results: list[dict], failures: list[str] = ()) -> str:
+    """Every table of a report's results (also for results read back from --json)."""
+    parts = [markdown(summarize(results)), gains_markdown(summarize_gains(results)),
+             ratios_markdown(summarize_ratios(results)),
+             classification_markdown(summarize_classification(results))]
+    text = "\n\n".join(p for p in parts if p)
     if failures:
-        table += "\n\nfailed runs (not in the means):\n" + "\n".join(failures)
-    return table, not failures
-
-
-if __name__ == "__main__":
-    text, ok = main_report(int(sys.argv[1]) if len(sys.argv) > 1 else 5, 2, None)
-    print(text)
-    sys.exit(0 if ok else 1)
+        text += "\n\nfailed runs (not in the means):\n" + "\n".join(failures)
+    return text

@@ -94,19 +94,88 @@ def test_report_rows_average_seeds_and_keep_drone_runs_apart():
                result("collaborative", 1, 95.0, 2, "greedy", 100.0),
                result("single-view", 0, 50.0)]
     summary = summarize(results)
-    assert summary[("street-busy", "collaborative")][0] == 92.0
-    assert summary[("street-busy", "collaborative + 2 drones (hover)")][0] == 96.0
-    assert summary[("street-busy", "collaborative + 2 drones (greedy)")][0] == 96.0
-    rows = [line.split(" | ")[1] for line in markdown(summary).splitlines()[2:]]
+    collab = summary[("street-busy", "collaborative")]
+    assert (collab["mean"][0], collab["min"][0], collab["max"][0], collab["runs"]) == (
+        92.0, 90.0, 94.0, 2)
+    assert summary[("street-busy", "collaborative + 2 drones (hover)")]["mean"][0] == 96.0
+    assert summary[("street-busy", "collaborative + 2 drones (greedy)")]["mean"][0] == 96.0
+    lines = markdown(summary).splitlines()
+    rows = [line.split(" | ")[1] for line in lines[2:]]
     assert rows == ["collaborative", "single-view", "collaborative + 2 drones (greedy)",
                     "collaborative + 2 drones (hover)"]
-    # TC and P: means over seeds; the time over the runs that classified everybody
+    # the spread over seeds beside the mean; a single run shows its value alone
+    assert lines[2].startswith("| street-busy | collaborative | 2 | 92.0 (90.0-94.0) | 80.0 (80.0-80.0) |")
+    assert lines[3].startswith("| street-busy | single-view | 1 | 50.0 | 80.0 |")
+    # TC and P: means and range over seeds; the time over the runs that classified everybody
     cls = summarize_classification(results)
-    assert cls[("street-busy", "collaborative + 2 drones (greedy)")] == (95.0, 85.0, 30.0, 1, 2)
-    assert cls[("street-busy", "collaborative + 2 drones (hover)")] == (40.0, 30.0, None, 0, 1)
+    greedy = cls[("street-busy", "collaborative + 2 drones (greedy)")]
+    assert (greedy["mean"], greedy["min"], greedy["max"]) == ([95.0, 85.0], [90.0, 80.0],
+                                                              [100.0, 90.0])
+    assert (greedy["time_to_all_s"], greedy["reached"], greedy["runs"]) == (30.0, 1, 2)
+    hover = cls[("street-busy", "collaborative + 2 drones (hover)")]
+    assert (hover["mean"], hover["time_to_all_s"], hover["reached"]) == ([40.0, 30.0], None, 0)
     table = classification_markdown(cls).splitlines()
-    assert table[2].startswith("| street-busy | collaborative + 2 drones (greedy) | 95.0 | 85.0 "
-                               "| 30.0 | 1 / 2 | 81.5 / 74.1 | 70.8 / 58.3 |")
+    assert table[2].startswith("| street-busy | collaborative + 2 drones (greedy) | 2 | "
+                               "95.0 (90.0-100.0) | 85.0 (80.0-90.0) | 30.0 | 1 / 2 | "
+                               "81.5 / 74.1 | 70.8 / 58.3 |")
+
+
+def test_report_compares_rows_seed_by_seed():
+    from services.report import summarize_gains, summarize_ratios, tables
+
+    def result(mode, seed, mota, ground_mota):
+        return {"scene": "street-busy", "mode": mode, "seed": seed, "flying": 0,
+                "tracking": {"image_plane": {"median": {"mota": mota, "idf1": mota, "motp": 70.0}},
+                             "ground_plane": {"mota": ground_mota, "idf1": ground_mota,
+                                              "motp": 80.0}}}
+
+    results = [result("collaborative", 0, 90.0, 95.0), result("collaborative", 1, 80.0, 90.0),
+               result("centralized", 0, 91.0, 100.0), result("centralized", 1, 82.0, 90.0),
+               result("single-view", 0, 85.0, 40.0),  # seed 1 has no single view: unpaired
+               result("centralized", 2, 99.0, 99.0)]  # nor a collaborative seed 2
+    ratios = summarize_ratios(results)[("street-busy", "ground_plane")]
+    assert ratios["runs"] == 2 and ratios["min"][0] == 95.0 and ratios["max"][0] == 100.0
+    gains = summarize_gains(results)["street-busy"]
+    assert gains["runs"] == 1 and gains["mean"] == [5.0, 5.0]
+    text = tables(results, ["collaborative street-busy seed 3: boom"])
+    assert "| street-busy | ground_plane | 2 | 97.5 (95.0-100.0) |" in text
+    assert "| street-busy | 1 | +5.0 | +5.0 |" in text
+    assert text.endswith("failed runs (not in the means):\ncollaborative street-busy seed 3: boom")
+
+
+def test_report_reads_saved_runs_back_and_names_a_bad_file(tmp_path, capsys):
+    import json
+
+    from services.cli import main
+    from services.report import ReportError, read_results
+
+    run = {"scene": "street-sparse", "mode": "collaborative", "seed": 0, "flying": 0,
+           "tracking": {"image_plane": {"median": {"mota": 90.0, "idf1": 80.0, "motp": 70.0}},
+                        "ground_plane": {"mota": 95.0, "idf1": 85.0, "motp": 75.0}}}
+    first, second = tmp_path / "a.json", tmp_path / "b.json"
+    first.write_text(json.dumps([run]))
+    second.write_text(json.dumps([run | {"seed": 1}, run | {"mode": "centralized"}]))
+    assert len(read_results([first, second])) == 3
+    assert main(["report", "--tables-from", f"{first},{second}"]) == 0
+    assert "| street-sparse | collaborative | 2 | 90.0 (90.0-90.0) |" in capsys.readouterr().out
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"scene": "x"}))
+    with pytest.raises(ReportError, match="bad.json: not a list of runs"):
+        read_results([bad])
+    assert main(["report", "--tables-from", str(tmp_path / "missing.json")]) == 2
+    assert "missing.json: cannot read saved report runs" in capsys.readouterr().err
+
+
+def test_report_seeds_flag_takes_ranges_lists_and_counts():
+    from services.cli import _seed_list
+    import argparse
+
+    assert _seed_list("0-9") == tuple(range(10))
+    assert _seed_list("5,6,7") == (5, 6, 7)
+    assert _seed_list("3") == (0, 1, 2)
+    for bad in ("x", "3-1", "0--1", "-2"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            _seed_list(bad)
 
 
 def test_a_failing_report_run_is_listed_and_the_others_kept(monkeypatch, tmp_path):
