@@ -16,6 +16,10 @@ and, when ``c > 0`` and the person is in the image (``v > 0``),
 
 with ``n`` standard normal per class and observation.  Everything broadcasts over any
 leading shape, so a vectorised training environment can call it on (envs, persons).
+
+The classifier runs on every box the detector reports, false positives too, and knows
+no more than its pixels: :func:`phantom_probabilities` gives a false positive the output
+a real person's box there would give.
 """
 
 from __future__ import annotations
@@ -160,3 +164,26 @@ def class_probabilities(true_class: np.ndarray, logo_px: np.ndarray, visible: np
     scale = params.sharpness * resolution(logo_px, params) * visible
     probs = softmax(np.broadcast_to(scale, shape)[..., None] * evidence)
     return np.where(observed[..., None], probs, 1.0 / g), observed
+
+
+def phantom_probabilities(focal: float, depth: np.ndarray, rng: np.random.Generator,
+                          params: ClassifierParams = ClassifierParams()
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """The classifier's output for false positives at true foot-point ``depth`` (k,),
+    drawn as for a real person: :func:`class_probabilities` on what the box's pixels
+    would show.
+
+    The choice (the paper says nothing of what a classifier makes of a detector's false
+    positive): a phantom looks like a person, so it wears a logo class drawn uniformly
+    (as the simulated people's are), faces a uniformly random direction (``c`` the cosine
+    of a uniform angle, so about half of them show a logo), is fully visible (``v = 1``:
+    a false positive is not a person partly hidden behind another) and its logo's width
+    follows from its depth like anyone's.  Its output is therefore observed by the same
+    rule as a real detection's, often with a confident class, and a tracker it feeds
+    gathers evidence exactly as from a person: nothing marks it as false.
+    """
+    depth = np.asarray(depth, float)
+    true_class = rng.integers(0, params.classes, depth.shape)
+    facing = np.cos(rng.uniform(0.0, 2 * np.pi, depth.shape))
+    return class_probabilities(true_class, logo_pixels(focal, depth, params),
+                               np.ones(depth.shape), facing, rng, params)

@@ -14,9 +14,13 @@ unit appearance feature, following the :class:`~sim_bridge.site.SensorModel` num
   viewpoint-dependent vector and per-detection noise, weighted so that two views of one
   person have mean cosine ``appearance_same`` and two people ``appearance_other``; an
   occluded person's feature is contaminated by its occluder's;
-* each detection of a real person carries the simulated logo classifier's output
-  (:mod:`sim_bridge.classifier`), drawn from the camera's own classifier stream so that
-  the detection noise is what it was before the classifier existed.
+* each detection carries the simulated logo classifier's output
+  (:mod:`sim_bridge.classifier`): a real person's from their logo, facing and visible
+  fraction, a false positive's from what its pixels would show
+  (:func:`~sim_bridge.classifier.phantom_probabilities`), so nothing in a frame tells a
+  phantom from a person but the evaluator's ``truth_ids``.  Both are drawn from the
+  camera's own classifier stream, so the detections are what they were before the
+  classifier existed.
 """
 
 from __future__ import annotations
@@ -27,7 +31,8 @@ import numpy as np
 
 from camera_agent.geometry import PinholeCamera
 
-from .classifier import ClassifierParams, class_probabilities, facing_cosine, logo_pixels
+from .classifier import (ClassifierParams, class_probabilities, facing_cosine, logo_pixels,
+                         phantom_probabilities)
 from .site import SensorModel
 from .walkers import GroundTruth
 
@@ -54,7 +59,7 @@ class SensorFrame:
     features: np.ndarray   # (n, D) float32 unit vectors
     truth_ids: np.ndarray  # (n,) int64 person id, -1 for false positives; diagnostics only
     class_probs: np.ndarray     # (n, G) float64 logo classifier output, uniform if unobserved
-    class_observed: np.ndarray  # (n,) bool the classifier saw the logo (false positives: no)
+    class_observed: np.ndarray  # (n,) bool the classifier saw a logo (phantoms' too)
 
 
 def _unit_rows(x: np.ndarray) -> np.ndarray:
@@ -211,10 +216,11 @@ class CameraSensor:
 
     ``rng`` is this camera's own stream, so cameras do not perturb each other's noise;
     ``height_range`` is the pedestrians' height range used for false positives;
-    ``classifier`` the logo classifier's constants.  The classifier's noise comes from a
-    child of ``rng`` (``rng.spawn``, which leaves ``rng``'s own draws untouched): it is
-    this camera's own like the detection noise, and the detections are the same whatever
-    the classifier draws.
+    ``classifier`` the logo classifier's constants.  The classifier's randomness (its
+    noise, and the false positives' logos and facings) comes from a child of ``rng``
+    (``rng.spawn``, which leaves ``rng``'s own draws untouched): it is this camera's own
+    like the detection noise, and the detections are the same whatever the classifier
+    draws.
     """
 
     def __init__(self, camera_id: str, camera: PinholeCamera, model: SensorModel,
@@ -280,13 +286,14 @@ class CameraSensor:
         det = self.detect(cam, truth.ids, boxes, depth, cam.distance_to(truth.positions),
                           viewing_angles(cam, truth.positions, truth.headings))
         probs, observed = self._classify(cam, truth, det.hit, depth, det.visible)
-        g = self.classifier.classes
-        false = len(det.order) - len(det.hit)
+        # Drawn after the real people's: a frame's real outputs do not depend on its phantoms.
+        fp_probs, fp_observed = phantom_probabilities(
+            cam.focal, det.false_positive_depth, self.classifier_rng, self.classifier)
         return SensorFrame(
             camera_id=self.camera_id, frame=truth.frame, time=truth.time, camera=cam,
             boxes=det.boxes, depth=det.depth, features=det.features, truth_ids=det.truth_ids,
-            class_probs=np.concatenate([probs, np.full((false, g), 1.0 / g)])[det.order],
-            class_observed=np.concatenate([observed, np.zeros(false, bool)])[det.order])
+            class_probs=np.concatenate([probs, fp_probs])[det.order],
+            class_observed=np.concatenate([observed, fp_observed])[det.order])
 
     def detect(self, cam: PinholeCamera, ids: np.ndarray, boxes: np.ndarray,
                depth: np.ndarray, ranges: np.ndarray, phi: np.ndarray) -> "Detections":
@@ -321,8 +328,9 @@ class CameraSensor:
             feats[hidden] = _unit_rows(mixed)
         det_boxes, det_depth = self._noisy(cam, boxes[hit], depth[hit], ranges[hit])
 
-        fp_boxes, fp_depth, fp_ranges = self._false_positives(cam, rng.poisson(m.false_positive_rate))
-        fp_boxes, fp_depth = self._noisy(cam, fp_boxes, fp_depth, fp_ranges)
+        fp_boxes, fp_true_depth, fp_ranges = self._false_positives(
+            cam, rng.poisson(m.false_positive_rate))
+        fp_boxes, fp_depth = self._noisy(cam, fp_boxes, fp_true_depth, fp_ranges)
         fp_feats = self.appearance.unknown(len(fp_boxes), rng)
 
         order = rng.permutation(len(hit) + len(fp_boxes))  # detectors report in no order
@@ -332,7 +340,7 @@ class CameraSensor:
             features=np.concatenate([feats, fp_feats]).astype(np.float32)[order],
             truth_ids=np.concatenate([ids[hit], np.full(len(fp_boxes), -1)]
                                      ).astype(np.int64)[order],
-            hit=hit, visible=visible, order=order)
+            hit=hit, visible=visible, false_positive_depth=fp_true_depth, order=order)
 
 
 @dataclass
@@ -345,4 +353,5 @@ class Detections:
     truth_ids: np.ndarray  # (k,) person id, -1 for false positives
     hit: np.ndarray        # indices of the people detected, in the order before ``order``
     visible: np.ndarray    # (n,) visible fraction of every person given
+    false_positive_depth: np.ndarray  # (f,) each phantom's true foot-point depth
     order: np.ndarray      # the permutation from (hits, false positives) to report order

@@ -173,8 +173,6 @@ def test_sensor_frames_carry_the_classifier_output():
             n = len(frame.truth_ids)
             assert frame.class_probs.shape == (n, 6) and frame.class_observed.shape == (n,)
             assert np.allclose(frame.class_probs.sum(axis=1), 1.0)
-            false_positive = frame.truth_ids < 0
-            assert not frame.class_observed[false_positive].any()
             assert np.allclose(frame.class_probs[~frame.class_observed], 1 / 6)
             seen += frame.class_observed.sum()
     assert seen > 0
@@ -196,8 +194,9 @@ def camera_and_person(heading):
     return camera, truth
 
 
-def sensor(camera, seed, params=PARAMS):
-    model = SensorModel(false_positive_rate=0.0, p_detect_full=1.0)
+def sensor(camera, seed, params=PARAMS, false_positive_rate=0.0, max_range_m=50.0):
+    model = SensorModel(false_positive_rate=false_positive_rate, p_detect_full=1.0,
+                        max_range_m=max_range_m)
     return CameraSensor("cam", camera, model,
                         AppearanceModel(model, np.random.SeedSequence(1)),
                         np.random.default_rng(seed), classifier=params)
@@ -221,3 +220,59 @@ def test_classifier_noise_leaves_detections_unchanged():
     for field in ("boxes", "depth", "features", "truth_ids"):
         assert (getattr(a, field) == getattr(b, field)).all()
     assert not (a.class_probs == b.class_probs).all()
+
+
+def test_phantoms_draw_nothing_from_the_detection_stream():
+    # Phantoms' logos, facings and noise come from the classifier's stream: observe()
+    # reports what detect() alone does with the same seed, whatever the classifier.
+    camera, truth = camera_and_person(np.pi)
+    frames = [sensor(camera, 4, params, false_positive_rate=3.0).observe(truth)
+              for params in (PARAMS, ClassifierParams(classes=4, noise=1.0))]
+    alone = sensor(camera, 4, false_positive_rate=3.0)
+    boxes, depth = camera.cylinder_boxes(truth.positions, 2 * truth.radii, truth.heights)
+    det = alone.detect(camera, truth.ids, boxes, depth, camera.distance_to(truth.positions),
+                       np.zeros(1))
+    assert (frames[0].truth_ids < 0).sum() > 0
+    for field in ("boxes", "depth", "features", "truth_ids"):
+        assert (getattr(frames[0], field) == getattr(det, field)).all()
+        assert (getattr(frames[1], field) == getattr(det, field)).all()
+
+
+NOBODY = GroundTruth(frame=0, time=0.0, ids=np.zeros(0, np.int64), positions=np.zeros((0, 3)),
+                     velocities=np.zeros((0, 2)), headings=np.zeros(0), radii=np.zeros(0),
+                     heights=np.zeros(0), classes=np.zeros(0, np.int64))
+
+
+def test_false_positives_look_like_people_to_the_classifier():
+    # A camera 1 m up seeing phantoms within 10 m: logos of 21 px and more, some resolved.
+    camera, _ = camera_and_person(0.0)
+    phantoms = sensor(camera, 0, false_positive_rate=3.0, max_range_m=10.0)
+    frames = [phantoms.observe(NOBODY) for _ in range(200)]
+    observed = np.concatenate([f.class_observed for f in frames])
+    probs = np.concatenate([f.class_probs for f in frames])
+    assert len(observed) > 400
+    # Facing the camera half the time, as a random person does.
+    assert 0.4 < observed.mean() < 0.6
+    confident = observed & (probs.max(axis=1) > 0.8)
+    assert confident.sum() > 20
+    # Any logo class, not one that would mark a phantom.
+    assert len(np.unique(probs[confident].argmax(axis=1))) == 6
+    assert np.allclose(probs[~observed], 1 / 6)
+
+
+def test_a_persons_classifier_output_is_the_same_with_or_without_phantoms():
+    # Seen obliquely (c = cos 1 = 0.54), the output is noisy between the logo and its
+    # look-alike; phantoms beside the person leave its distribution as it was.
+    camera, truth = camera_and_person(np.pi - 1.0)
+    outputs = []
+    for rate in (0.0, 3.0):
+        camera_sensor = sensor(camera, 7, false_positive_rate=rate)
+        frames = [camera_sensor.observe(truth) for _ in range(500)]
+        outputs.append(np.stack([f.class_probs[f.truth_ids == 0][0] for f in frames]))
+        assert all(f.class_observed[f.truth_ids == 0].all() for f in frames)
+    without, with_phantoms = outputs
+    # The first frame draws the person's noise first: exactly the same output.
+    assert (without[0] == with_phantoms[0]).all()
+    assert not (without == with_phantoms).all()
+    se = np.sqrt((without.var(axis=0) + with_phantoms.var(axis=0)) / len(without))
+    assert (np.abs(without.mean(axis=0) - with_phantoms.mean(axis=0)) < 4 * se + 1e-9).all()

@@ -3,9 +3,14 @@
 import numpy as np
 import pytest
 
+from camera_agent.geometry import PinholeCamera
+from camera_agent.manager import CameraTracker
 from drone_agent.beliefs import conflate_all
 from drone_agent.sharing import SharedBeliefs
 from protocol import BeliefMessage, ProtocolError, encode_belief
+from sim_bridge.sensor import AppearanceModel, CameraSensor
+from sim_bridge.site import SensorModel
+from sim_bridge.walkers import GroundTruth
 
 G = 6
 
@@ -81,3 +86,28 @@ def test_bad_or_foreign_evidence_is_refused_and_changes_nothing():
     assert np.array_equal(me.beliefs(ids)[0], before)
     with pytest.raises(ValueError, match="cannot be its own peer"):
         SharedBeliefs("cam1", G, ["cam1"])
+
+
+def test_a_tracker_fed_by_false_positives_gathers_evidence_as_from_a_person():
+    # Nobody in view, only phantoms: a deployed camera cannot tell them from people, so
+    # the trackers they start gather the classifier's confident outputs like any other.
+    camera = PinholeCamera.from_fov(1440, 900, 90, [0.0, 0.0, 1.0], 0.0, 0.0)
+    model = SensorModel(false_positive_rate=2.0, max_range_m=10.0)
+    phantoms = CameraSensor("drone1", camera, model,
+                            AppearanceModel(model, np.random.SeedSequence(1)),
+                            np.random.default_rng(0))
+    tracker = CameraTracker("drone1", feature_dim=model.appearance_dim)
+    me = SharedBeliefs("drone1", G, ["drone2"])
+    ids = []
+    for frame in range(20):
+        nobody = GroundTruth(frame=frame, time=frame / 4, ids=np.zeros(0, np.int64),
+                             positions=np.zeros((0, 3)), velocities=np.zeros((0, 2)),
+                             headings=np.zeros(0), radii=np.zeros(0), heights=np.zeros(0),
+                             classes=np.zeros(0, np.int64))
+        seen = phantoms.observe(nobody)
+        tracker.observe(frame, seen.time, camera, seen.boxes, seen.depth, seen.features)
+        tracker.fuse([])
+        me.observe(frame, seen.class_probs, seen.class_observed, tracker)
+        ids.extend(tracker.consensus_ids(tracker.detection_trackers).tolist())
+    belief, _ = me.beliefs(np.unique([i for i in ids if i >= 0]))
+    assert belief.max() > 0.8
