@@ -1,10 +1,11 @@
 """Detections to cylinder measurements with their noise (paper eq. 1-2 and R).
 
 The paper leaves R unspecified; the authors' code scales it with the cylinder height.
-We derive it from the sensor's own noise figures instead (pixel noise of the box corners
-and the depth noise), linearising eq. (1)-(2), so that far people get a larger,
-ray-elongated R: the filter then trusts a near camera more than a far one, which is
-what the information-form fusion of eq. (4) needs to weigh cameras correctly.
+We derive it from the noise figures the camera assumes for its sensor instead
+(:class:`SensorNoise`: pixel noise of the box corners and the depth noise), linearising
+eq. (1)-(2), so that far people get a larger, ray-elongated R: the filter then trusts a
+near camera more than a far one, which is what the information-form fusion of eq. (4)
+needs to weigh cameras correctly.
 """
 
 from __future__ import annotations
@@ -42,7 +43,14 @@ SIZE_VAR_FLOOR = 1e-4
 
 @dataclass(frozen=True)
 class SensorNoise:
-    """What a camera agent knows about its own sensor (defaults: the simulator's)."""
+    """What a camera's tracker assumes of its own detector's and depth sensor's noise.
+
+    The tracker's configuration (a site's ``[measurement_noise]``, through
+    :meth:`sim_bridge.site.Site.tracker_noise`), never the simulated world's: a deployed
+    camera has only a datasheet's or a calibration's figures.  The defaults are our
+    assumption for a typical CNN person detector (corners to 5 % of the box height) and
+    a stereo or time-of-flight depth sensor (2 % of the range plus 5 cm).
+    """
 
     box_noise_frac: float = 0.05   # std of each box corner, fraction of box height
     depth_noise_rel: float = 0.02  # depth std = rel * range + abs
@@ -93,7 +101,7 @@ def cylinder_measurements(camera: PinholeCamera, boxes: np.ndarray, depth: np.nd
     J[:, 0, 0] = 1.0
     J[:, 1, 0] = (0.5 * (boxes[:, 0] + boxes[:, 2]) - camera.cx) / camera.focal
     J[:, 2, 0] = (boxes[:, 3] - camera.cy) / camera.focal
-    # the sensor's depth noise grows with the range |p_r| = d |r|
+    # the assumed depth noise grows with the range |p_r| = d |r|
     sigma_d = noise.depth_noise_rel * depth * np.linalg.norm(J[:, :, 0], axis=1) + noise.depth_noise_abs
     J[:, 1, 1] = J[:, 2, 2] = scale
     stds = np.stack([sigma_d, sigma_px / np.sqrt(2.0), sigma_px], axis=1)
@@ -171,7 +179,7 @@ def _wide_enough(boxes: np.ndarray) -> np.ndarray:
 
 
 def _corner_std(boxes: np.ndarray, noise: SensorNoise) -> np.ndarray:
-    """Pixel std of each box corner: the sensor's fraction of the box height."""
+    """Pixel std of each box corner: the assumed fraction of the box height."""
     return noise.box_noise_frac * np.abs(boxes[:, 3] - boxes[:, 1])
 
 

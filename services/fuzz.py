@@ -52,7 +52,7 @@ def seed_messages(frames: int = 3) -> dict[str, list[bytes]]:
 
     site = load_site("street-busy")
     world = World(site, 0, frames)
-    trackers = {c: CameraTracker(c, site.tracker_config(), site.sensor_noise(),
+    trackers = {c: CameraTracker(c, site.tracker_config(), site.tracker_noise(),
                                  site.sensor.appearance_dim) for c in world.cameras}
     seeds: dict[str, list[bytes]] = {kind: [] for kind in DECODERS}
     for _ in range(frames):

@@ -97,7 +97,7 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
                                          weights)
     n_frames = world.frames
     sensor = site.sensor
-    noise = site.sensor_noise()
+    noise = site.tracker_noise()
     cam_ids = list(world.cameras) + drone_ids
     dim = sensor.appearance_dim
     if mode == "centralized":

@@ -392,9 +392,10 @@ def replay(dataset: Dataset, grid: Grid, seed: int = 0,
            rate_hz: float = ANNOTATION_RATE_HZ, model: SensorModel = SensorModel(),
            config: TrackerConfig | None = None,
            progress: Callable[[int, int], None] | None = None,
-           detector: str = "sensor") -> ReplayRecord:
+           detector: str = "sensor", noise: SensorNoise = SensorNoise()) -> ReplayRecord:
     """Detect (``detector``, see ``DETECTORS``), track and score every annotated frame
-    (see the module docstring)."""
+    (see the module docstring).  ``model`` is the simulated detector's noise, ``noise``
+    what the trackers assume of it: their own figures, not copied from ``model``."""
     if detector not in DETECTORS:
         raise ReplayError(f"--detector: must be one of {', '.join(DETECTORS)}, got {detector!r}")
     start = _time.perf_counter()
@@ -415,7 +416,6 @@ def replay(dataset: Dataset, grid: Grid, seed: int = 0,
     sensors = {c: CameraSensor(c, cam, model, appearance, World.sensor_rng(sensors_seq, c))
                for c, cam in cameras.items()}
     config = config or tracker_config_at(rate_hz, REPLAY_TRACKER)
-    noise = SensorNoise(model.box_noise_frac, model.depth_noise_rel, model.depth_noise_abs)
     trackers = {c: CameraTracker(c, config, noise, model.appearance_dim) for c in cameras}
     central = CentralTracker(config, noise, model.appearance_dim)
     ground = GroundPlaneAccumulator(GROUND_GATE_M)

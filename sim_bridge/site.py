@@ -7,8 +7,8 @@ ignored default.  Every problem a user can make in a site file surfaces as one
 user never has to read a traceback from inside pydantic or tomllib.
 
 Sites can inherit: ``base = "street"`` loads the built-in (or relative path) base and
-deep-merges the file's tables over it (lists replace), so the seven built-in sequences
-are a few lines each on top of the two scene files.
+deep-merges the file's tables over it (lists replace), so the eight built-in sequences
+are a few lines each on top of the two scene files (or of another sequence).
 
 Conventions follow :mod:`camera_agent.geometry` (x, y on the ground, z up, metres).
 """
@@ -36,7 +36,7 @@ from .classifier import ClassifierParams
 SCENES_DIR = Path(__file__).with_name("scenes")
 BASE_SITES = ("street", "font")
 SEQUENCES = ("street-sparse", "street-medium", "street-busy", "street-crowd",
-             "font-sparse", "font-medium", "font-busy")
+             "font-sparse", "font-medium", "font-busy", "street-busy-mismatched")
 # Cameras and drones may sit outside the walkable bounds (on a facade, a pole, in the
 # air beside the area) but not absurdly far: this catches swapped or mistyped
 # coordinates without constraining real layouts.
@@ -189,8 +189,7 @@ class SensorModel(_Strict):
     max_range_m: PositiveFloat = Field(
         50.0, description="people farther than this from the camera centre are never "
                           "detected (also the evaluation range)")
-    # Positive, not merely non-negative: the tracker's measurement covariance R comes
-    # from these noises, and zero noise would make it singular.
+    # Positive, not merely non-negative: no real detector places a box exactly.
     box_noise_frac: PositiveFloat = Field(
         0.05, description="std of each box corner, as a fraction of the box height")
     false_positive_rate: NonNegativeFloat = Field(
@@ -211,6 +210,33 @@ class SensorModel(_Strict):
         if self.appearance_other >= self.appearance_same:
             raise ValueError("need appearance_other < appearance_same")
         return self
+
+
+_ASSUMED = SensorNoise()
+
+
+class MeasurementNoise(_Strict):
+    """What the cameras' trackers assume of their detector's and depth sensor's noise
+    (the measurement covariance R of :mod:`camera_agent.measurement`), through
+    :meth:`Site.tracker_noise`.
+
+    The tracker's own configuration, never read from ``[sensor]``: a deployed camera
+    knows its noise only from a datasheet or a calibration, not from the world, so a site
+    whose ``[sensor]`` differs tracks with these figures unchanged.  The defaults are
+    :class:`~camera_agent.measurement.SensorNoise`'s, a typical person detector and depth
+    sensor's; a site's ``[measurement_noise]`` table may override any of them.  Positive,
+    all of them: an assumed noise of zero would make R singular.
+    """
+
+    box_noise_frac: PositiveFloat = Field(
+        _ASSUMED.box_noise_frac, description="assumed std of each box corner, as a "
+                                             "fraction of the box height")
+    depth_noise_rel: PositiveFloat = Field(
+        _ASSUMED.depth_noise_rel, description="assumed depth noise std growth per metre "
+                                              "of range")
+    depth_noise_abs: PositiveFloat = Field(
+        _ASSUMED.depth_noise_abs, description="assumed depth noise std at zero range, m "
+                                              "(std = rel*range + abs)")
 
 
 class MeshSpec(_Strict):
@@ -355,6 +381,7 @@ class Site(_Strict):
         "SC, sec. 6.3): with the site's cameras, a ring of static cameras without drones")
     pedestrians: PedestrianSpec = PedestrianSpec(count=0)
     sensor: SensorModel = SensorModel()
+    measurement_noise: MeasurementNoise = MeasurementNoise()
     mesh: MeshSpec = MeshSpec()
     tracker: dict[str, bool | float] = Field(
         default_factory=dict, description="overrides of camera_agent.tracks.TrackerConfig "
@@ -514,10 +541,10 @@ class Site(_Strict):
                                  f"got {value}")
         return values
 
-    def sensor_noise(self) -> SensorNoise:
-        """What a camera agent knows of its sensor's noise (for its measurement R)."""
-        m = self.sensor
-        return SensorNoise(m.box_noise_frac, m.depth_noise_rel, m.depth_noise_abs)
+    def tracker_noise(self) -> SensorNoise:
+        """What the camera agents assume of their sensor's noise (for their measurement
+        R): the [measurement_noise] table, whatever the simulated [sensor] does."""
+        return SensorNoise(**self.measurement_noise.model_dump())
 
     def classifier_params(self) -> ClassifierParams:
         """The simulated classifier's constants: the [classifier] table and the number

@@ -99,7 +99,7 @@ def test_what_a_decoder_lets_through_leaves_a_tracker_finite(data):
         msg = decode(bytes_)
     except ProtocolError:
         return
-    tracker = CameraTracker("cam2", site.tracker_config(), site.sensor_noise(),
+    tracker = CameraTracker("cam2", site.tracker_config(), site.tracker_noise(),
                             site.sensor.appearance_dim)
     world = World(site, 0, 2)
     for _ in range(2):

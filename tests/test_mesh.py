@@ -425,7 +425,7 @@ def test_a_camera_restarted_mid_sequence_fuses_its_first_frame_with_its_neighbou
     site = load_site("street-sparse")
     truth, sensed = World(site, seed=0, frames=1).step()
     neighbour = site.neighbours_of("cam1")[0]
-    tracker = CameraTracker(neighbour, site.tracker_config(), site.sensor_noise(),
+    tracker = CameraTracker(neighbour, site.tracker_config(), site.tracker_noise(),
                             site.sensor.appearance_dim)
     seen = sensed[neighbour]
     tracker.observe(300, truth.time, seen.camera, seen.boxes, seen.depth, seen.features)

@@ -5,6 +5,7 @@ from pathlib import Path
 
 import pytest
 
+from camera_agent.measurement import SensorNoise
 from sim_bridge.site import SensorModel, SiteError, builtin_sites, load_site
 
 from site_files import assert_site_error, street_variant
@@ -18,9 +19,10 @@ def write(tmp_path: Path, name: str, text: str) -> Path:
 
 def test_every_builtin_loads():
     names = builtin_sites()
-    assert len(names) == 7
+    assert len(names) == 8
     expected = {"street-sparse": 5, "street-medium": 10, "street-busy": 15, "street-crowd": 60,
-                "font-sparse": 5, "font-medium": 10, "font-busy": 15}
+                "font-sparse": 5, "font-medium": 10, "font-busy": 15,
+                "street-busy-mismatched": 15}
     for name in names + ["street", "font"]:
         site = load_site(name)
         assert [c.id for c in site.cameras] == ["cam1", "cam2", "cam3"]
@@ -29,6 +31,15 @@ def test_every_builtin_loads():
         assert len(site.camera_models()) == 3
         if name in expected:
             assert site.name == name and site.pedestrians.count == expected[name]
+
+
+def test_the_mismatched_scene_has_a_worse_detector_than_its_trackers_assume():
+    busy, mismatched = load_site("street-busy"), load_site("street-busy-mismatched")
+    assert mismatched.sensor == SensorModel(box_noise_frac=0.075,
+                                            p_detect_full=0.8, false_positive_rate=1.0)
+    assert mismatched.tracker_noise() == busy.tracker_noise() == SensorNoise()
+    same = mismatched.model_dump() | {"name": busy.name, "sensor": busy.sensor.model_dump()}
+    assert same == busy.model_dump()
 
 
 def test_chain_graph_and_dimensions():
@@ -65,6 +76,18 @@ count = 3
     assert site.source == path.resolve()
 
 
+def test_the_trackers_noise_is_their_own_not_the_worlds(tmp_path):
+    noisy_world = load_site(write(tmp_path, "world.toml", 'base = "street"\n[sensor]\n'
+                                  'box_noise_frac = 0.2\ndepth_noise_rel = 0.1\n'
+                                  'depth_noise_abs = 0.3\n'))
+    assert noisy_world.sensor.box_noise_frac == 0.2
+    assert noisy_world.tracker_noise() == SensorNoise()
+    assumed = load_site(write(tmp_path, "assumed.toml", 'base = "street"\n'
+                              '[measurement_noise]\nbox_noise_frac = 0.08\n'))
+    assert assumed.tracker_noise() == SensorNoise(box_noise_frac=0.08)
+    assert assumed.sensor == SensorModel()
+
+
 def test_relative_base_and_trajectory_file(tmp_path):
     sub = tmp_path / "scenes"
     sub.mkdir()
@@ -92,6 +115,12 @@ def test_relative_base_and_trajectory_file(tmp_path):
     ('[[drones]]\nid = "cam1"\nstart = [0, 0, 10]\n', "drones", "duplicate"),
     ('[tracker]\nmax_mises = 3\n', "tracker", "unknown tracker setting 'max_mises'"),
     ('[sensor]\nbox_noise_frac = 0\n', "sensor.box_noise_frac", "greater than 0"),
+    ('[measurement_noise]\ndepth_noise_rel = 0\n', "measurement_noise.depth_noise_rel",
+     "greater than 0"),
+    ('[measurement_noise]\nbox_noise_frac = -0.1\n', "measurement_noise.box_noise_frac",
+     "greater than 0"),
+    ('[measurement_noise]\nbox_noise = 0.1\n', "measurement_noise.box_noise",
+     "Extra inputs are not permitted"),
     ('[tracker]\nmax_misses = -3\n', "tracker", "must be >= 0"),
     ('[tracker]\nmax_misses = 2.7\n', "tracker",
      "tracker setting 'max_misses' must be a whole number, got 2.7"),
