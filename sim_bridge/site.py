@@ -225,7 +225,8 @@ class MeasurementNoise(_Strict):
     whose ``[sensor]`` differs tracks with these figures unchanged.  The defaults are
     :class:`~camera_agent.measurement.SensorNoise`'s, a typical person detector and depth
     sensor's; a site's ``[measurement_noise]`` table may override any of them.  Positive,
-    all of them: an assumed noise of zero would make R singular.
+    all of them: no detector or depth sensor is exact, and an assumed box noise of zero
+    would make R singular.
     """
 
     box_noise_frac: PositiveFloat = Field(
