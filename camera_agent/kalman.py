@@ -1,9 +1,25 @@
 """Constant-velocity Kalman filtering of cylinders and the Kalman-consensus update.
 
 State x = (x, y, z, w, h, vx, vy) (paper sec. 3.1, with the last two read as velocities,
-see NOTES.md).  The measurement is the full 7-d cylinder z (eq. 1-2 plus the velocity
-from the last association), so H = I.  Every function is batched over trackers: the
-leading axis of each array indexes trackers.
+see NOTES.md).  The measurement is the cylinder z = (x, y, z, w, h) of eq. (1)-(2), so H
+selects the first five entries; velocity is left to the constant-velocity model, which
+estimates it from successive positions.
+
+Sec. 4.1 also measures velocity "with the last data association", (p_k - p_last) / dt.
+Both positions are measurements the filter fuses anyway (p_last at its own frame), so
+that velocity is no new information: fused as independent it counts them twice and the
+filter grows over-confident in velocity.  Measured (tests/test_consistency.py, 400
+constant-velocity targets drawn from this model, R-consistent noise, 4 Hz): with the
+pseudo-measurement (variance 2 R / dt^2 + (accel_std dt)^2, no cross-covariance) the
+velocity NEES is 2.26 for one camera and 2.66 for a fully connected network of four
+(99 % band for 2 dof: 1.75-2.27), the full-state NEES 7.30 and 7.85 (band 6.53-7.49);
+with H selecting the cylinder they lie inside.  Modelling the pseudo-measurement's
+correlation with p_k and removing p_last's already fused share instead gives back, at
+best, what the filter computes from the same positions.  Tracking did not suffer on
+the street sequences (README, "How it works").
+
+Every function is batched over trackers: the leading axis of each array indexes
+trackers.
 """
 
 from __future__ import annotations
@@ -11,9 +27,10 @@ from __future__ import annotations
 import numpy as np
 
 STATE_DIM = 7
+MEASUREMENT_DIM = 5      # the cylinder (x, y, z, w, h)
 POSITION = slice(0, 2)   # x, y
 VELOCITY = slice(5, 7)   # vx, vy
-H = np.eye(STATE_DIM)
+H = np.eye(MEASUREMENT_DIM, STATE_DIM)
 
 
 def transition_matrix(dt: float) -> np.ndarray:
@@ -45,18 +62,10 @@ def predict(x: np.ndarray, P: np.ndarray, F: np.ndarray, Q: np.ndarray
 
 
 def information_form(z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Eq. (3): u = H^T R^-1 z and U = H^T R^-1 H for (n, 7) measurements with (n, 7, 7)
-    covariances.  Infinite variances may be encoded as zero rows/columns of R^-1 by
-    passing ``R`` already inverted; see :func:`information_from_precision`."""
+    """Eq. (3): u = H^T R^-1 z (n, 7) and U = H^T R^-1 H (n, 7, 7) for (n, 5) cylinder
+    measurements with (n, 5, 5) covariances.  The velocity rows and columns are zero: a
+    camera measures no velocity, and messages carry no entries for it."""
     R_inv = np.linalg.inv(R)
-    return information_from_precision(z, R_inv)
-
-
-def information_from_precision(z: np.ndarray, R_inv: np.ndarray
-                               ) -> tuple[np.ndarray, np.ndarray]:
-    """Eq. (3) given the measurement precision R^-1 directly, so that components that
-    were not measured (precision 0, e.g. velocity before a second association) carry no
-    information."""
     U = H.T @ R_inv @ H
     u = np.einsum("ij,njk,nk->ni", H.T, R_inv, z)
     return u, U

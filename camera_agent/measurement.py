@@ -15,7 +15,6 @@ import numpy as np
 
 from .calibration import CalibratedCamera
 from .geometry import PinholeCamera
-from .kalman import STATE_DIM
 
 
 #: Narrowest box (pixels, either side) that still places a person.
@@ -212,19 +211,3 @@ def boxes_unoccluded(boxes: np.ndarray, depth: np.ndarray) -> np.ndarray:
     nearer = np.asarray(depth)[None, :] < np.asarray(depth)[:, None]
     return ~(_overlaps(boxes) & nearer).any(axis=1)
 
-
-def full_measurement(z5: np.ndarray, R5: np.ndarray, velocity: np.ndarray,
-                     velocity_var: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The 7-d measurement z = (x, y, z, w, h, vx, vy) and its precision R^-1.
-
-    ``velocity_var`` (n, 2) is the per-axis variance of the velocity measured from the last
-    association (paper sec. 4.1); ``inf`` where there is no previous association, which
-    gives that part zero precision (no information) rather than a made-up value.
-    """
-    n = len(z5)
-    z = np.concatenate([z5, np.nan_to_num(velocity)], axis=1)
-    precision = np.zeros((n, STATE_DIM, STATE_DIM))
-    precision[:, :5, :5] = np.linalg.inv(R5)
-    inv_v = np.where(np.isfinite(velocity_var), 1.0 / velocity_var, 0.0)
-    precision[:, 5, 5], precision[:, 6, 6] = inv_v[:, 0], inv_v[:, 1]
-    return z, precision

@@ -13,10 +13,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import association as lda
-from .kalman import (POSITION, STATE_DIM, VELOCITY, information_from_precision,
+from .kalman import (POSITION, STATE_DIM, VELOCITY, information_form,
                      kalman_consensus_update, predict, process_noise, sum_information,
                      transition_matrix)
-from .measurement import Measurements, full_measurement
+from .measurement import Measurements
 
 
 @dataclass(frozen=True)
@@ -54,8 +54,7 @@ class TrackerConfig:
     accel_std: float = 1.0            # m/s^2, pedestrians turning and avoiding
     shape_std: float = 0.01           # m per frame on z, w, h
     init_velocity_std: float = 1.5    # m/s, a new tracker's velocity is unknown
-    max_velocity_dt: float = 2.0      # s; older associations give no velocity measurement
-    max_speed: float = 3.0            # m/s; a faster "velocity measurement" is a wrong pair
+    max_speed: float = 3.0            # m/s; a neighbour's tracker this fast is not copied
     neighbour_birth_misses: int = 1   # a neighbour's tracker must be this fresh to copy
     merge_gate: float = 2.0           # confirmed trackers closer than this (Mahalanobis,
     merge_velocity: float = 1.0       # std units), moving alike (m/s) and looking alike
@@ -134,8 +133,6 @@ class TrackSet:
     hits: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     misses: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     confirmed: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
-    last_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
-    last_time: np.ndarray = field(default_factory=lambda: np.zeros(0))
     last_frame: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     gallery: np.ndarray | None = None        # (n, B, D) float32
     gallery_valid: np.ndarray | None = None  # (n, B) bool
@@ -163,7 +160,7 @@ class TrackSet:
         return len(self.ids)
 
     _PER_TRACK = ("ids", "global_ids", "births", "x", "P", "hits", "misses", "confirmed",
-                  "last_xy", "last_time", "last_frame", "gallery", "gallery_valid", "gallery_scores",
+                  "last_frame", "gallery", "gallery_valid", "gallery_scores",
                   "gallery_assoc", "gallery_own", "appearance_sent")
 
     # -- membership ------------------------------------------------------------------
@@ -176,10 +173,11 @@ class TrackSet:
     def add(self, x: np.ndarray, P: np.ndarray, *, confirmed: bool,
             global_ids: np.ndarray | None = None, births: np.ndarray | None = None,
             gallery: np.ndarray | None = None, gallery_valid: np.ndarray | None = None,
-            last_xy: np.ndarray | None = None, last_time: float = np.nan,
+            detected: bool = False,
             lookups: list[dict[str, int]] | None = None) -> np.ndarray:
         """Append trackers; returns their indices.  Unless given (or given as -1), each
-        gets a global id of its own, born now."""
+        gets a global id of its own, born now.  ``detected``: born from this camera's
+        detections this frame (else copies of a neighbour's trackers)."""
         n = len(x)
         B, D = self.config.gallery_budget, self.feature_dim
         ids = np.arange(self.next_id, self.next_id + n, dtype=np.int64)
@@ -194,9 +192,7 @@ class TrackSet:
             "x": x, "P": P,
             "hits": np.ones(n, dtype=np.int64), "misses": np.zeros(n, dtype=np.int64),
             "confirmed": np.full(n, confirmed),
-            "last_xy": np.full((n, 2), np.nan) if last_xy is None else last_xy,
-            "last_time": np.full(n, last_time),
-            "last_frame": np.full(n, -1 if np.isnan(last_time) else self.frame, dtype=np.int64),
+            "last_frame": np.full(n, self.frame if detected else -1, dtype=np.int64),
             "gallery": np.zeros((n, B, D), np.float32) if gallery is None else gallery,
             "gallery_valid": np.zeros((n, B), bool) if gallery_valid is None else gallery_valid,
             "gallery_scores": np.zeros((n, B)),
@@ -309,30 +305,20 @@ class TrackSet:
         self._remember(rows, cols, meas)
         return contrib, cols, np.flatnonzero(free)
 
-    def _contributions(self, rows: np.ndarray, cols: np.ndarray, meas: Measurements
+    @staticmethod
+    def _contributions(rows: np.ndarray, cols: np.ndarray, meas: Measurements
                        ) -> Contributions:
-        """Eq. (3) for matched pairs, with the velocity measured since the tracker's last
-        association (sec. 4.1); none when that is unknown or too old."""
-        z5, R5 = meas.z[cols], meas.R[cols]
-        dt = self.time - self.last_time[rows]
-        usable = np.isfinite(dt) & (dt > 0) & (dt <= self.config.max_velocity_dt)
-        safe_dt = np.where(usable, dt, 1.0)
-        velocity = (z5[:, :2] - self.last_xy[rows]) / safe_dt[:, None]
-        usable &= np.linalg.norm(np.nan_to_num(velocity), axis=1) <= self.config.max_speed
-        pos_var = 2.0 * np.stack([R5[:, 0, 0], R5[:, 1, 1]], axis=1)
-        vel_var = pos_var / safe_dt[:, None] ** 2 + (self.config.accel_std * safe_dt[:, None]) ** 2
-        vel_var = np.where(usable[:, None], vel_var, np.inf)
-        velocity = np.where(usable[:, None], velocity, 0.0)
-        z, precision = full_measurement(z5, R5, velocity, vel_var)
-        u, U = information_from_precision(z, precision)
+        """Eq. (3) for matched pairs: the cylinder alone.  The velocity of sec. 4.1
+        ("computed with the last data association") is left to the constant-velocity
+        model, which gets it from the same successive positions without counting them
+        twice (see :mod:`camera_agent.kalman`)."""
+        u, U = information_form(meas.z[cols], meas.R[cols])
         return Contributions(rows, u, U)
 
     def _remember(self, rows: np.ndarray, cols: np.ndarray, meas: Measurements) -> None:
         """Hits, last association and the galleries of eq. (7)-(8) for matched pairs."""
         self.hits[rows] += 1
         self.misses[rows] = 0
-        self.last_xy[rows] = meas.z[cols, :2]
-        self.last_time[rows] = self.time
         self.last_frame[rows] = self.frame
         clean = self._clean_appearance(meas)[cols]
         rows, cols = rows[clean], cols[clean]
@@ -365,8 +351,7 @@ class TrackSet:
             return idx
         z5, R5 = meas.z[idx], meas.R[idx]
         x = np.concatenate([z5, np.zeros((len(idx), 2))], axis=1)
-        new = self.add(x, self.initial_covariance(R5), confirmed=False,
-                       last_xy=z5[:, :2].copy(), last_time=self.time)
+        new = self.add(x, self.initial_covariance(R5), confirmed=False, detected=True)
         clean = self._clean_appearance(meas)[idx]
         self.add_features(new[clean], meas.features[idx][clean])
         return new

@@ -24,12 +24,13 @@ def test_process_noise_is_white_acceleration():
 
 
 def test_information_form_hand_worked():
-    # Eq. (3) with H = I and a diagonal R: u = z / sigma^2, U = diag(1 / sigma^2).
-    z = np.array([[2.0, 4.0, 0.0, 0.5, 1.7, 1.0, 0.0]])
-    sig2 = np.array([0.5, 2.0, 0.1, 0.01, 0.04, 1.0, 4.0])
+    # Eq. (3) with H selecting the cylinder and a diagonal R: u = z / sigma^2,
+    # U = diag(1 / sigma^2) on the cylinder, nothing on the velocity.
+    z = np.array([[2.0, 4.0, 0.0, 0.5, 1.7]])
+    sig2 = np.array([0.5, 2.0, 0.1, 0.01, 0.04])
     u, U = information_form(z, np.diag(sig2)[None])
-    np.testing.assert_allclose(u[0], z[0] / sig2)
-    np.testing.assert_allclose(U[0], np.diag(1 / sig2))
+    np.testing.assert_allclose(u[0], np.concatenate([z[0] / sig2, [0.0, 0.0]]))
+    np.testing.assert_allclose(U[0], np.diag(np.concatenate([1 / sig2, [0.0, 0.0]])))
 
 
 def test_sum_information_adds_per_owner():
@@ -70,7 +71,7 @@ def _simulate(n_cams, steps, adjacency, seed=0):
     dt = 0.25
     F, Q = transition_matrix(dt), process_noise(dt, 1.0, 0.01)
     truth = np.array([0.0, 0.0, 0.0, 0.6, 1.8, 1.2, 0.3])
-    R = [np.diag(rng.uniform(0.05, 1.0, 7)) for _ in range(n_cams)]
+    R = [np.diag(rng.uniform(0.05, 1.0, 5)) for _ in range(n_cams)]
     x = np.tile(truth + rng.normal(0, 0.5, 7), (n_cams, 1))
     P = np.tile(np.eye(7), (n_cams, 1, 1))
     xc, Pc = x[:1].copy(), P[:1].copy()
@@ -79,7 +80,7 @@ def _simulate(n_cams, steps, adjacency, seed=0):
         truth = F @ truth
         x, P = predict(x, P, F, Q)
         xc, Pc = predict(xc, Pc, F, Q)
-        z = np.stack([rng.multivariate_normal(truth, R[c]) for c in range(n_cams)])
+        z = np.stack([rng.multivariate_normal(truth[:5], R[c]) for c in range(n_cams)])
         u, U = information_form(z, np.stack(R))
         # Every camera sums its own and its neighbours' information (eq. 4).
         y = np.stack([u[adjacency[c] | (np.arange(n_cams) == c)].sum(0) for c in range(n_cams)])
