@@ -13,10 +13,18 @@ constant-velocity targets drawn from this model, R-consistent noise, 4 Hz): with
 pseudo-measurement (variance 2 R / dt^2 + (accel_std dt)^2, no cross-covariance) the
 velocity NEES is 2.26 for one camera and 2.66 for a fully connected network of four
 (99 % band for 2 dof: 1.75-2.27), the full-state NEES 7.30 and 7.85 (band 6.53-7.49);
-with H selecting the cylinder they lie inside.  Modelling the pseudo-measurement's
-correlation with p_k and removing p_last's already fused share instead gives back, at
-best, what the filter computes from the same positions.  Tracking did not suffer on
-the street sequences (README, "How it works").
+with H selecting the cylinder they are 6.95 / 1.98 and 7.01 / 1.98, inside.  The
+alternative, the pseudo-measurement with its cross-covariance with p_k and p_last's
+already fused share taken out, is no alternative: (p_k - p_last) / dt is a function
+of two measurements the filter has, and with their information accounted for it adds
+none.  Tracking paid a little (``ommatidia run``, 500 frames, means of seeds 0-4,
+before -> after): street-busy collaborative image median MOTA 97.15 -> 96.96, IDF1
+95.76 -> 95.87, ground MOTA 98.50 -> 98.34, IDF1 96.07 -> 95.15 (seeds 0 and 3);
+centralized 97.09 -> 96.95, 95.37 -> 95.28, 98.45 -> 98.34, 94.91 -> 94.39;
+street-crowd collaborative seed 0: 90.80 -> 89.01, 85.68 -> 82.19, 94.00 -> 92.85,
+81.13 -> 79.96.  The gates (:class:`~camera_agent.tracks.TrackerConfig`) were chosen
+with the smaller, over-confident velocity covariance, whose predicted position
+covariance was smaller too.
 
 Every function is batched over trackers: the leading axis of each array indexes
 trackers.

@@ -109,3 +109,49 @@ def test_full_state_nees_is_chi_square(n_cams):
     assert low < full < high, f"full-state NEES {full:.2f} outside [{low:.2f}, {high:.2f}]"
     low, high = _band(2, RUNS)
     assert low < velocity < high, f"velocity NEES {velocity:.2f} outside [{low:.2f}, {high:.2f}]"
+
+
+def test_velocity_nees_on_a_simulated_street():
+    """The cameras' own trackers on 200 frames of street-busy, against the simulator's
+    velocities: each camera's reported trackers that its detections update, matched
+    to the nearest person within a metre.  The velocity NEES is below the 2 of a
+    consistent filter: ``accel_std`` is a turning pedestrian's, larger than what most
+    walkers do between frames, so P overstates the velocity error (mean 1.0, median
+    0.46 on seed 0; the pseudo-measurement of sec. 4.1 gave 1.1 and 0.54).  The band
+    asks that it neither claim more than it knows (the median below chi-square(2)'s
+    1.39) nor bury the velocity under a covariance several times too large (the mean
+    above 0.6).  Pairs above 30 are wrong matches (people crossing), not errors."""
+    from scipy.optimize import linear_sum_assignment
+
+    from camera_agent.manager import CameraTracker
+    from services.pipeline import distributed_step
+    from sim_bridge.site import load_site
+    from sim_bridge.world import World
+
+    site = load_site("street-busy")
+    world = World(site, seed=0, frames=200)
+    trackers = {c: CameraTracker(c, site.tracker_config(), site.sensor_noise(),
+                                 site.sensor.appearance_dim) for c in world.cameras}
+    neighbours = site.neighbours_at({})
+    nees = []
+    for truth, sensed in world:
+        distributed_step(trackers, neighbours, truth.frame, truth.time,
+                         {c: (s.camera, s.boxes, s.depth, s.features) for c, s in sensed.items()})
+        if truth.frame < 20:  # births settle
+            continue
+        for tracker in trackers.values():
+            est = tracker.estimates()
+            idx = np.flatnonzero(est.measured)
+            dist = np.linalg.norm(est.x[idx, None, :2] - truth.positions[None, :, :2], axis=2)
+            rows, cols = linear_sum_assignment(np.where(dist < 1.0, dist, 1e6))
+            near = dist[rows, cols] < 1.0
+            rows, cols = idx[rows[near]], cols[near]
+            err = est.x[rows][:, VELOCITY] - truth.velocities[cols]
+            nees.append(np.einsum("ni,ni->n", err, np.linalg.solve(
+                est.P[rows][:, VELOCITY, VELOCITY], err[..., None])[..., 0]))
+    nees = np.concatenate(nees)
+    assert len(nees) > 2000
+    assert np.mean(nees > 30) < 0.01
+    nees = nees[nees < 30]
+    assert 0.6 < nees.mean() < 2.0, f"velocity NEES mean {nees.mean():.2f}"
+    assert np.median(nees) < chi2.median(2)
