@@ -196,7 +196,7 @@ class EstimatesMessage(WireModel):
     """State covariance, exactly symmetric."""
     measured: Annotated[np.ndarray, Array(np.bool_, ("n",))]
     """Whether the agent's own detections updated the tracker lately (only those count
-    in the network's ground-plane tracks, see ``services.evaluator.network_tracks``)."""
+    in the ground-plane tracks the evaluator reports, see ``services.evaluator.ground_tracks``)."""
     beliefs: Annotated[np.ndarray, Array(np.float64, ("n", "G"), non_negative=True)]
     """A classifying agent's global class belief of each tracker (issue 7: what TC and
     P score); (n, 0) from an agent that does not classify."""

@@ -36,7 +36,15 @@ from pathlib import Path
 import motmetrics as mm
 import numpy as np
 
-from services.export import read_mot_boxes
+from services.export import read_ground_csv, read_mot_boxes
+
+IMAGE_IOU = 0.3
+"""The least IoU at which a tracker's box matches a ground-truth box: the evaluator's
+(sec. 6.2) and, by default, :func:`score_mot_files`', so a re-scored export gives the
+run's own numbers."""
+GROUND_GATE_M = 1.0
+"""The farthest, in metres, a ground-plane track may be from a person and still match:
+the evaluator's and, by default, :func:`score_ground_files`'."""
 
 # Names as motmetrics knows them; num_detections is its count of matches + switches.
 _MM_METRICS = [
@@ -129,7 +137,7 @@ class ImagePlaneAccumulator(_Accumulator):
 
     _dim = 4
 
-    def __init__(self, iou_threshold: float = 0.3) -> None:
+    def __init__(self, iou_threshold: float = IMAGE_IOU) -> None:
         """``iou_threshold``: the least IoU at which a ground-truth box and a hypothesis may match."""
         super().__init__()
         self.iou_threshold = iou_threshold
@@ -153,7 +161,7 @@ class GroundPlaneAccumulator(_Accumulator):
 
     _dim = 2
 
-    def __init__(self, gate_m: float = 1.0) -> None:
+    def __init__(self, gate_m: float = GROUND_GATE_M) -> None:
         """``gate_m``: the farthest, in metres, a hypothesis may be from a ground-truth position and still match."""
         super().__init__()
         if gate_m <= 0:
@@ -198,15 +206,27 @@ def median_score(scores: dict[str, MotScore]) -> dict:
     return {f.name: float(np.median([getattr(s, f.name) for s in scores.values()])) for f in fields(MotScore)}
 
 
-def score_mot_files(gt_path: str | Path, hyp_path: str | Path, iou_threshold: float = 0.5) -> MotScore:
-    """Score a MOTChallenge result file against a ground-truth file.
+def score_mot_files(gt_path: str | Path, hyp_path: str | Path,
+                    iou_threshold: float = IMAGE_IOU) -> MotScore:
+    """Score a MOTChallenge result file against a ground-truth file (``CAM_tracks.txt``
+    against ``CAM_gt.txt`` of ``ommatidia run --out``)."""
+    return _score_files(ImagePlaneAccumulator(iou_threshold), read_mot_boxes(gt_path),
+                        read_mot_boxes(hyp_path))
 
-    Frames are aligned by frame number; a frame present in only one file counts as all
-    misses or all false positives, as in py-motmetrics' ``compare_to_groundtruth``.
-    """
-    gt, hyp = read_mot_boxes(gt_path), read_mot_boxes(hyp_path)
-    accumulator = ImagePlaneAccumulator(iou_threshold)
-    empty = (np.empty(0, dtype=np.int64), np.empty((0, 4)))
+
+def score_ground_files(gt_path: str | Path, hyp_path: str | Path,
+                       gate_m: float = GROUND_GATE_M) -> MotScore:
+    """Score a ground-plane CSV of tracks against one of ground truth
+    (``network_tracks.csv`` against ``ground_truth.csv`` of ``ommatidia run --out``)."""
+    return _score_files(GroundPlaneAccumulator(gate_m), read_ground_csv(gt_path),
+                        read_ground_csv(hyp_path))
+
+
+def _score_files(accumulator: _Accumulator, gt: dict, hyp: dict) -> MotScore:
+    """Frames are aligned by frame number; a frame present in only one file counts as all
+    misses or all false positives, as in py-motmetrics' ``compare_to_groundtruth``, and
+    a frame in neither file is not counted (so ``num_frames`` counts frames with a row)."""
+    empty = (np.empty(0, dtype=np.int64), np.empty((0, accumulator._dim)))
     for frame in sorted(gt.keys() | hyp.keys()):
         accumulator.add(*gt.get(frame, empty), *hyp.get(frame, empty))
     return accumulator.score()

@@ -126,20 +126,20 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
                     (s.camera, s.boxes, s.depth, s.features) for s in sensed.values()])
                 shared = central.estimates()
                 estimates = {c: shared for c in cam_ids}
-                network = (shared.global_ids, shared.x[:, :2])
+                reporters = {"central": shared}
             else:
                 frame_bytes, frame_trackers = distributed_step(
                     trackers, neighbours, truth.frame, truth.time,
                     {c: (s.camera, s.boxes, s.depth, s.features) for c, s in sensed.items()})
                 sent_bytes, sent_trackers = sent_bytes + frame_bytes, sent_trackers + frame_trackers
                 estimates = {c: trackers[c].estimates() for c in cam_ids}
-                network = None
+                reporters = estimates
                 if perception is not None:
                     perception.observe(truth.frame, sensed, trackers)
                 if fleet is not None and perception is not None:
                     fleet.viewpoints.update(perception.decide(fleet.poses(), estimates))
             t2 = time.perf_counter()
-            evaluator.add(k, truth, {c: sensed[c].camera for c in cam_ids}, estimates, network)
+            evaluator.add(k, truth, {c: sensed[c].camera for c in cam_ids}, estimates, reporters)
             if perception is not None:
                 perception.score(truth, estimates)
             t3 = time.perf_counter()

@@ -11,7 +11,8 @@ distributed tracker exactly as ``ommatidia run`` does (:func:`pipeline.distribut
 and are scored on the ground plane (1 m gate) and in every image (IoU 0.3).  The
 centralized filter (:class:`CentralTracker`, every camera's detections in one tracker,
 as ``ommatidia report``'s centralized rows) tracks the same detections alongside, and
-its ground-plane score comes with the network's: what the sensor model leaves to track,
+its ground-plane score comes with the network's, under the same rules
+(:class:`services.evaluator.GroundPlaneScores`): what the sensor model leaves to track,
 apart from what the distributed manager loses.
 
 Choices the dataset leaves open:
@@ -59,8 +60,8 @@ from sim_bridge.sensor import AppearanceModel, CameraSensor, viewing_angles
 from sim_bridge.site import SensorModel
 from sim_bridge.world import World
 
-from .evaluator import hypothesis_boxes, network_tracks
-from .metrics import GroundPlaneAccumulator, ImagePlaneAccumulator, median_score
+from .evaluator import GroundPlaneScores, hypothesis_boxes, scoring_conventions
+from .metrics import IMAGE_IOU, ImagePlaneAccumulator, median_score
 from .pipeline import distributed_step
 
 FORMATS = ("wildtrack",)
@@ -160,7 +161,6 @@ AREA_PAD_M = 1.0
 #: foot points and the annotated positions before the grid flags are called wrong
 #: (MultiviewX: 0.1 m; a wrong origin, cell, width or unit: metres).
 GRID_CHECK_M = 1.0
-GROUND_GATE_M, IOU_THRESHOLD = 1.0, 0.3
 
 
 class ReplayError(ValueError):
@@ -418,9 +418,12 @@ def replay(dataset: Dataset, grid: Grid, seed: int = 0,
     noise = SensorNoise(model.box_noise_frac, model.depth_noise_rel, model.depth_noise_abs)
     trackers = {c: CameraTracker(c, config, noise, model.appearance_dim) for c in cameras}
     central = CentralTracker(config, noise, model.appearance_dim)
-    ground = GroundPlaneAccumulator(GROUND_GATE_M)
-    ground_central = GroundPlaneAccumulator(GROUND_GATE_M)
-    image = {c: ImagePlaneAccumulator(IOU_THRESHOLD) for c in cameras}
+    ground, ground_central = GroundPlaneScores(), GroundPlaneScores()
+    image = {c: ImagePlaneAccumulator(IMAGE_IOU) for c in cameras}
+
+    def on_grid(xy: np.ndarray) -> np.ndarray:
+        return ((xy >= area[0]) & (xy <= area[1])).all(axis=1)
+
     sent_bytes = sent_trackers = 0
     for k, frame in enumerate(dataset.frames):
         t = k / rate_hz
@@ -431,12 +434,8 @@ def replay(dataset: Dataset, grid: Grid, seed: int = 0,
         central.step(k, t, observations.values())
         sent_bytes, sent_trackers = sent_bytes + frame_bytes, sent_trackers + frame_trackers
         estimates = {c: tr.estimates() for c, tr in trackers.items()}
-        net_ids, net_xy = network_tracks(estimates)
-        reference = central.estimates()
-        for acc, ids, xy in ((ground, net_ids, net_xy),
-                             (ground_central, reference.global_ids, reference.x[:, :2])):
-            on_grid = ((xy >= area[0]) & (xy <= area[1])).all(axis=1)
-            acc.add(frame.ids, frame.positions, ids[on_grid], xy[on_grid])
+        ground.add(frame.ids, frame.positions, estimates, on_grid)
+        ground_central.add(frame.ids, frame.positions, {"central": central.estimates()}, on_grid)
         for v, (c, cam) in enumerate(cameras.items()):
             shown = np.isfinite(frame.boxes[:, v, 0])
             image[c].add(frame.ids[shown], frame.boxes[shown, v],
@@ -446,8 +445,9 @@ def replay(dataset: Dataset, grid: Grid, seed: int = 0,
     per_camera = {c: acc.score() for c, acc in image.items()}
     metrics = {"image_plane": {"median": median_score(per_camera),
                                "per_camera": {c: s.as_dict() for c, s in per_camera.items()}},
-               "ground_plane": ground.score().as_dict(),
-               "ground_plane_centralized": ground_central.score().as_dict()}
+               **ground.scores("ground_plane"),
+               **ground_central.scores("ground_plane_centralized"),
+               "scoring": scoring_conventions()}
     n = len(dataset.frames)
     return ReplayRecord(
         str(dataset.root), seed, n, rate_hz, grid, graph, metrics, error, detector,

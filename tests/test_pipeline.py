@@ -1,11 +1,15 @@
-"""The evaluator's view of a run: network tracks and the boxes a camera reports."""
+"""The evaluator's view of a run: ground-plane tracks under one rule for every tracker,
+and the boxes a camera reports."""
 
 import numpy as np
 import pytest
 
 from camera_agent.geometry import PinholeCamera
 from camera_agent.manager import TrackEstimates
-from services.evaluator import hypothesis_boxes, network_tracks
+from services import evaluator
+from services.evaluator import (RAW_RULE, GroundPlaneScores, GroundRule, ground_tracks,
+                                hypothesis_boxes)
+from services.metrics import GROUND_GATE_M, IMAGE_IOU, GroundPlaneAccumulator
 from services.pipeline import run_scene
 from sim_bridge.site import load_site
 
@@ -20,40 +24,90 @@ def estimates(gids, xy, var, measured=True):
                           np.broadcast_to(np.asarray(measured, bool), (n,)).copy())
 
 
-def test_network_tracks_weigh_cameras_by_information():
+def test_ground_tracks_weigh_cameras_by_information():
     a = estimates([7, 9], [[0.0, 0.0], [10.0, 0.0]], [1.0, 1.0])
     b = estimates([7], [[0.9, 0.0]], [2.0])  # less certain: counts half as much
-    ids, xy = network_tracks({"a": a, "b": b})
+    ids, xy = ground_tracks({"a": a, "b": b})
     assert ids.tolist() == [7, 9]
     np.testing.assert_allclose(xy, [[0.3, 0.0], [10.0, 0.0]])
 
 
-def test_network_tracks_report_the_surest_of_two_people_under_one_id():
+def test_ground_tracks_report_the_surest_of_two_people_under_one_id():
     # two people crossed: camera b measures another one under a's id, 3 m away, and
     # c agrees with b; b is surer than a, so the group is b's person (c pulls it a bit)
     a = estimates([7, 9], [[0.0, 0.0], [10.0, 0.0]], [1.0, 1.0])
     b = estimates([7, 9], [[3.0, 0.0], [10.5, 0.0]], [0.5, 1.0])
     c = estimates([7], [[3.5, 0.0]], [0.5])
-    ids, xy = network_tracks({"a": a, "b": b, "c": c})
+    ids, xy = ground_tracks({"a": a, "b": b, "c": c})
     assert ids.tolist() == [7, 9]
     np.testing.assert_allclose(xy, [[3.25, 0.0], [10.25, 0.0]])
-    # the plain mean of every member is what the gate replaces
-    _, plain = network_tracks({"a": a, "b": b, "c": c}, agreement_m=np.inf)
+    # the plain mean of every member is what the agreement radius replaces
+    _, plain = ground_tracks({"a": a, "b": b, "c": c}, GroundRule(True, np.inf))
     np.testing.assert_allclose(plain[0], [(0 + 6 + 7) / 5, 0.0])
 
 
-def test_network_tracks_leave_out_what_no_camera_measured():
+def test_ground_tracks_leave_out_what_no_camera_measured():
     a = estimates([7, 9], [[0.0, 0.0], [10.0, 0.0]], [1.0, 1.0], measured=[True, False])
     b = estimates([7, 8], [[3.0, 0.0], [30.0, 0.0]], [1.0, 1.0], measured=False)
-    ids, xy = network_tracks({"a": a, "b": b})
+    ids, xy = ground_tracks({"a": a, "b": b})
     # b's copy of 7 does not pull a's measurement; 8 and 9 are only copies
     assert ids.tolist() == [7]
     np.testing.assert_allclose(xy, [[0.0, 0.0]])
+    # the raw rule keeps every copy and means all of a group's members
+    ids, xy = ground_tracks({"a": a, "b": b}, RAW_RULE)
+    assert ids.tolist() == [7, 8, 9]
+    np.testing.assert_allclose(xy, [[1.5, 0.0], [30.0, 0.0], [10.0, 0.0]])
 
 
-def test_network_tracks_of_nobody():
-    ids, xy = network_tracks({"a": estimates([], np.zeros((0, 2)), [])})
-    assert len(ids) == 0 and xy.shape == (0, 2)
+def test_ground_tracks_of_nobody():
+    for rule in evaluator.GROUND_RULES.values():
+        ids, xy = ground_tracks({"a": estimates([], np.zeros((0, 2)), [])}, rule)
+        assert len(ids) == 0 and xy.shape == (0, 2)
+        ids, xy = ground_tracks({}, rule)
+        assert len(ids) == 0 and xy.shape == (0, 2)
+
+
+def test_one_rule_scores_the_same_tracks_the_same_whoever_reports_them():
+    # A centralized filter and one camera of the network report the same trackers: 7 on
+    # the person, 8 coasting on no detection since its person left, 4 m away.
+    truth_ids, truth_xy = np.array([1]), np.array([[0.0, 0.0]])
+    same = estimates([7, 8], [[0.1, 0.0], [4.0, 0.0]], [0.1, 0.1], measured=[True, False])
+    # the old scoring: the network through its rule, the centralized filter raw
+    network_rule = GroundPlaneAccumulator()
+    network_rule.add(truth_ids, truth_xy, *ground_tracks({"cam1": same}))
+    raw_central = GroundPlaneAccumulator()
+    raw_central.add(truth_ids, truth_xy, same.global_ids, same.x[:, :2])
+    assert (network_rule.score().mota, raw_central.score().mota) == (100.0, 0.0)
+    # the one rule: each rule gives both trackers the same numbers
+    network, central = GroundPlaneScores(), GroundPlaneScores()
+    network.add(truth_ids, truth_xy, {"cam1": same})
+    central.add(truth_ids, truth_xy, {"central": same})
+    assert network.scores("ground_plane") == central.scores("ground_plane")
+    scores = central.scores("ground_plane")
+    assert scores["ground_plane"]["mota"] == 100.0 and scores["ground_plane"]["fp"] == 0
+    assert scores["ground_plane_raw"]["mota"] == 0.0 and scores["ground_plane_raw"]["fp"] == 1
+
+
+@pytest.mark.parametrize("mode", ["collaborative", "centralized"])
+def test_every_tracker_goes_through_ground_tracks_under_every_rule(monkeypatch, mode):
+    calls = []
+
+    def spy(reports, rule=evaluator.REPORTING_RULE):
+        calls.append((sorted(reports), rule))
+        return ground_tracks(reports, rule)
+
+    monkeypatch.setattr(evaluator, "ground_tracks", spy)
+    rec = run_scene(load_site("street-sparse"), mode, seed=0, frames=5)
+    reporters = ["central"] if mode == "centralized" else ["cam1", "cam2", "cam3"]
+    rules = list(evaluator.GROUND_RULES.values())
+    assert calls == [(reporters, rule) for _ in range(5) for rule in rules]
+    # the JSON says what it was scored with
+    tracking = rec.summary()["tracking"]
+    assert tracking["scoring"] == {
+        "image_iou": IMAGE_IOU, "ground_gate_m": GROUND_GATE_M,
+        "ground_rules": {"ground_plane": {"measured_only": True, "agreement_m": 1.0},
+                         "ground_plane_raw": {"measured_only": False, "agreement_m": None}}}
+    assert tracking["ground_plane"]["num_frames"] == tracking["ground_plane_raw"]["num_frames"] == 5
 
 
 def test_camera_reports_only_boxes_in_view_and_range():
