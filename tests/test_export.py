@@ -1,9 +1,14 @@
-"""Round trips of the track files, their standard conventions, and errors that say where."""
+"""Round trips of the track files, their standard conventions, errors that say where,
+and a run's exports re-scored by py-motmetrics alone to the run's own numbers."""
 
+import json
+import subprocess
+import sys
 import warnings
 
 import motmetrics as mm
 import numpy as np
+import pandas as pd
 import pytest
 
 from services.export import (
@@ -13,7 +18,7 @@ from services.export import (
     write_ground_csv,
     write_mot_boxes,
 )
-from services.metrics import score_mot_files
+from services.metrics import GROUND_GATE_M, IMAGE_IOU, score_ground_files, score_mot_files
 
 BOX_ROWS = [
     (0, 7, 10.0, 20.0, 30.0, 60.0),
@@ -116,3 +121,67 @@ def test_bad_ground_csv_names_file_and_line(tmp_path, text, line, reason):
     with pytest.raises(TrackFileError, match=reason) as error:
         read_ground_csv(path)
     assert str(error.value).startswith(f"{path}:{line}: ")
+
+
+# -- an exported run, re-scored by py-motmetrics alone ------------------------------------
+MM_FIELDS = {"mota": "mota", "idf1": "idf1", "precision": "precision", "recall": "recall",
+             "fp": "num_false_positives", "fn": "num_misses", "idsw": "num_switches",
+             "num_gt": "num_objects", "num_matches": "num_detections",
+             "num_frames": "num_frames", "mostly_tracked": "mostly_tracked",
+             "mostly_lost": "mostly_lost"}
+PERCENT = {"mota", "idf1", "precision", "recall"}
+
+
+def _motmetrics_rescore(gt, hyp, dist: str, distfields: list[str], distth: float) -> dict:
+    """Our score fields from py-motmetrics' own comparison of two loaded files; MOTP
+    comes back as its mean matched distance."""
+    acc = mm.utils.compare_to_groundtruth(gt, hyp, dist, distfields=distfields, distth=distth)
+    row = mm.metrics.create().compute(acc, metrics=[*MM_FIELDS.values(), "motp"],
+                                      return_dataframe=False)
+    out = {ours: float(row[theirs]) * (100.0 if ours in PERCENT else 1.0)
+           for ours, theirs in MM_FIELDS.items()}
+    return out | {"mean_distance": float(row["motp"])}
+
+
+def _load_ground(path):
+    """A ground-plane CSV as motmetrics' loaders give MOTChallenge files."""
+    table = pd.read_csv(path).rename(columns={"frame": "FrameId", "id": "Id", "x": "X", "y": "Y"})
+    return table.set_index(["FrameId", "Id"])
+
+
+@pytest.mark.parametrize("mode", ["collaborative", "centralized"])
+def test_exported_run_rescores_with_motmetrics_to_the_json(tmp_path, monkeypatch, mode):
+    out = tmp_path / "out"
+    res = subprocess.run([sys.executable, "-m", "services.cli", "run", "street-sparse",
+                          "--mode", mode, "--frames", "40", "--quiet", "--plot", "none",
+                          "--json", str(tmp_path / "m.json"), "--out", str(out)],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    tracking = json.loads((tmp_path / "m.json").read_text())["tracking"]
+    assert (tracking["scoring"]["image_iou"], tracking["scoring"]["ground_gate_m"]) == (
+        IMAGE_IOU, GROUND_GATE_M)
+    # motmetrics' iou_matrix calls np.asfarray, which numpy 2 removed
+    monkeypatch.setattr(np, "asfarray", lambda a: np.asarray(a, dtype=float), raising=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # py-motmetrics' pandas calls are noisy on pandas 3
+        again = {cam: _motmetrics_rescore(mm.io.loadtxt(str(out / f"{cam}_gt.txt")),
+                                          mm.io.loadtxt(str(out / f"{cam}_tracks.txt")),
+                                          "iou", None, 1.0 - IMAGE_IOU)
+                 for cam in tracking["image_plane"]["per_camera"]}
+        ground = _motmetrics_rescore(_load_ground(out / "ground_truth.csv"),
+                                     _load_ground(out / "network_tracks.csv"),
+                                     "euc", ["X", "Y"], GROUND_GATE_M)
+    # every count and ratio to the digit; MOTP to the files' rounding (0.001 px, 0.1 mm)
+    for cam, score in tracking["image_plane"]["per_camera"].items():
+        assert {k: score[k] for k in MM_FIELDS} == {k: again[cam][k] for k in MM_FIELDS}, cam
+        assert score["motp"] == pytest.approx(100 * (1 - again[cam]["mean_distance"]), abs=1e-3)
+    score = tracking["ground_plane"]
+    assert {k: score[k] for k in MM_FIELDS} == {k: ground[k] for k in MM_FIELDS}
+    assert score["motp"] == pytest.approx(100 * (1 - ground["mean_distance"] / GROUND_GATE_M),
+                                          abs=1e-3)
+    # and so do our own readers, at their default IoU and gate
+    for cam, score in tracking["image_plane"]["per_camera"].items():
+        ours = score_mot_files(out / f"{cam}_gt.txt", out / f"{cam}_tracks.txt").as_dict()
+        assert {k: ours[k] for k in MM_FIELDS} == {k: score[k] for k in MM_FIELDS}, cam
+    ours = score_ground_files(out / "ground_truth.csv", out / "network_tracks.csv").as_dict()
+    assert {k: ours[k] for k in MM_FIELDS} == {k: tracking["ground_plane"][k] for k in MM_FIELDS}

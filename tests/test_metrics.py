@@ -7,14 +7,20 @@ import numpy as np
 import pytest
 from motmetrics.distances import boxiou
 
+from services.evaluator import Evaluator
+from services.export import write_ground_csv, write_mot_boxes
 from services.metrics import (
+    GROUND_GATE_M,
+    IMAGE_IOU,
     GroundPlaneAccumulator,
     ImagePlaneAccumulator,
     MotScore,
     iou_matrix,
     median_score,
+    score_ground_files,
     score_mot_files,
 )
+from sim_bridge.site import load_site
 
 TUD = importlib.resources.files("motmetrics") / "data"
 
@@ -181,3 +187,21 @@ def test_median_score():
     assert set(even) == set(score(0, 0).as_dict())
     with pytest.raises(ValueError):
         median_score({})
+
+
+def test_file_scoring_defaults_are_the_evaluators(tmp_path):
+    evaluator = Evaluator(load_site("street-sparse"), ["cam1"])
+    assert evaluator.image["cam1"].iou_threshold == IMAGE_IOU == 0.3
+    assert all(acc.gate_m == GROUND_GATE_M == 1.0
+               for acc in evaluator.ground.accumulators.values())
+    # a box at IoU 0.4 matches by default (it would not at the common 0.5)
+    write_mot_boxes(tmp_path / "gt.txt", [(0, 1, 0.0, 0.0, 10.0, 10.0)])
+    write_mot_boxes(tmp_path / "hyp.txt", [(0, 5, 0.0, 0.0, 10.0, 4.0)])
+    assert score_mot_files(tmp_path / "gt.txt", tmp_path / "hyp.txt").num_matches == 1
+    assert score_mot_files(tmp_path / "gt.txt", tmp_path / "hyp.txt", 0.5).num_matches == 0
+    # a track 0.9 m off matches at the 1 m gate, one 1.1 m off does not
+    write_ground_csv(tmp_path / "gt.csv", [(0, 1, 0.0, 0.0), (1, 1, 0.0, 0.0)])
+    write_ground_csv(tmp_path / "hyp.csv", [(0, 5, 0.9, 0.0), (1, 5, 1.1, 0.0)])
+    ground = score_ground_files(tmp_path / "gt.csv", tmp_path / "hyp.csv")
+    assert (ground.num_matches, ground.fp, ground.fn, ground.num_frames) == (1, 1, 1, 2)
+    assert ground.motp == pytest.approx(10.0)

@@ -61,11 +61,19 @@ def test_cli_replay_prints_the_table_and_writes_the_json(sample_replay):
     # the target is checked below; these say a break in the calibration, the
     # measurements or the graph from a tracker that merely misses it
     assert ground["idf1"] > 85 and ground["motp"] > 70
-    # the centralized filter on the same detections: what the sensor model leaves to
-    # track (seed 0: MOTA 88.7), apart from what the distributed manager loses
+    # the centralized filter on the same detections, under the same rules: what the
+    # sensor model leaves to track (seed 0: MOTA 88.9), apart from what the distributed
+    # manager loses
     central = data["tracking"]["ground_plane_centralized"]
     assert "centralized" in res.stdout and central["num_gt"] == 434
     assert central["mota"] > 80 and central["idf1"] > 85
+    # both trackers under the raw rule too (every reported tracker), and what it all
+    # was scored with
+    for key in ("ground_plane_raw", "ground_plane_centralized_raw"):
+        assert data["tracking"][key]["num_gt"] == 434
+    scoring = data["tracking"]["scoring"]
+    assert (scoring["image_iou"], scoring["ground_gate_m"]) == (0.3, 1.0)
+    assert set(scoring["ground_rules"]) == {"ground_plane", "ground_plane_raw"}
 
 
 def test_the_replay_tracker_beats_the_depth_cameras_defaults():
@@ -106,7 +114,7 @@ def test_galleries_from_the_front_boxes_of_groups_pay_on_the_crowd():
 
 def test_cli_replay_reaches_the_target_mota(sample_replay):
     """The issue's target on the command's default run (seed 0: 81.6; centralized
-    88.7)."""
+    88.9)."""
     res, path = sample_replay
     assert res.returncode == 0, res.stderr
     assert json.loads(path.read_text())["tracking"]["ground_plane"]["mota"] >= TARGET_MOTA
