@@ -68,7 +68,8 @@ class GroundRule:
 
 
 REPORTING_RULE = GroundRule(measured_only=True, agreement_m=AGREEMENT_M)
-"""What the network reports as its ground-plane output: see :func:`ground_tracks`."""
+"""What a tracker reports as its ground-plane output (the JSON's ``ground_plane``, the
+exports): see :func:`ground_tracks`."""
 RAW_RULE = GroundRule(measured_only=False, agreement_m=np.inf)
 """Every reported tracker, each consensus id the plain information-weighted mean of all
 its members: the same tracks with nothing left out, to show what the reporting rule
@@ -126,11 +127,13 @@ def ground_tracks(reports: dict[str, TrackEstimates], rule: GroundRule = REPORTI
 
 
 class GroundPlaneScores:
-    """One tracker's ground-plane scores (1 m gate, sec. 6.2) under every rule of
-    :data:`GROUND_RULES`, frame by frame."""
+    """One tracker's ground-plane scores (``GROUND_GATE_M``, sec. 6.2) under every rule
+    of :data:`GROUND_RULES`, frame by frame.  The gate is not a parameter, so that
+    :func:`scoring_conventions` says what every score was computed with."""
 
-    def __init__(self, gate_m: float = GROUND_GATE_M) -> None:
-        self.accumulators = {suffix: GroundPlaneAccumulator(gate_m) for suffix in GROUND_RULES}
+    def __init__(self) -> None:
+        self.accumulators = {suffix: GroundPlaneAccumulator(GROUND_GATE_M)
+                             for suffix in GROUND_RULES}
 
     def add(self, truth_ids: np.ndarray, truth_xy: np.ndarray,
             reports: dict[str, TrackEstimates],
@@ -147,7 +150,7 @@ class GroundPlaneScores:
                 ids, xy = ids[keep], xy[keep]
             self.accumulators[suffix].add(truth_ids, truth_xy, ids, xy)
             tracks[suffix] = ids, xy
-        return tracks[""]
+        return tracks[""]  # the reporting rule's
 
     def scores(self, key: str) -> dict:
         """``{key + suffix: score}`` for every rule, in the JSON layout."""
