@@ -92,7 +92,7 @@ def test_the_mean_over_sensor_seeds_reaches_the_target_mota():
     """The issue's target as the tracker's expected score, not one lucky seed: the
     sample has 10 frames, so one seed of the sensor model's misses, noise and false
     positives moves the MOTA by +-5 (30 seeds: 78.6-89.4, mean 83.6, centralized
-    87.4)."""
+    under the same rule 87.9)."""
     dataset = read_wildtrack(SAMPLE)
     runs = [replay(dataset, Grid(), seed=seed).metrics for seed in range(30)]
     network = np.mean([r["ground_plane"]["mota"] for r in runs])
