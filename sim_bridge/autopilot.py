@@ -23,6 +23,9 @@ Two styles, following what the real SITLs do (see shared/reference/NOTES.md):
   above mean sea level (NaN: the site's ``takeoff_altitude_m``).  Refusals answer
   MAV_RESULT_TEMPORARILY_REJECTED, as PX4 does.
 
+Both report the autopilot's state estimate, not the truth (LOCAL_POSITION_NED,
+GLOBAL_POSITION_INT, GPS_RAW_INT, ATTITUDE, VFR_HUD: :meth:`Vehicle.estimate`, with the
+site's ``[flight.estimate]`` lag, bias and noise), and fly setpoints in its frame.
 Both: sensors go healthy (GPS 3-D fix, EKF position, pre-arm check) ``health_delay_s``
 after start; arming before that is refused.  An armed drone that does not take off
 disarms after ``auto_disarm_s``.  Unknown commands get MAV_RESULT_UNSUPPORTED, bad
@@ -54,7 +57,8 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from .site import Site
-from .vehicle import (FlightState, Mode, Setpoint, Vehicle, VehicleError, ned_to_site,
+from .vehicle import (FlightState, Mode, NavigationEstimate, Setpoint, Vehicle,
+                      VehicleError, ned_to_site,
                       ned_velocity_to_site, ned_yaw_to_site, site_to_geodetic, site_to_ned,
                       site_velocity_to_ned, site_yaw_to_ned)
 
@@ -536,9 +540,14 @@ class AutopilotEndpoint(_Served):
             self._now - self._boot >= self.vehicle.flight.health_delay_s
 
     def flight_state(self) -> FlightState:
-        """The vehicle's current flight state (thread-safe snapshot)."""
+        """The vehicle's current true flight state (thread-safe snapshot)."""
         with self._lock:
             return self.vehicle.state()
+
+    def estimate(self) -> NavigationEstimate:
+        """What the autopilot reports of its flight now (thread-safe snapshot)."""
+        with self._lock:
+            return self.vehicle.estimate()
 
     def stats(self) -> EndpointStats:
         """Counters of breaches, clamps and refusals (thread-safe)."""
@@ -900,9 +909,10 @@ class AutopilotEndpoint(_Served):
     def _boot_ms(self) -> int:
         return int((self._now - (self._boot or self._now)) * 1000) & 0xFFFFFFFF
 
-    def _geodetic(self) -> tuple[int, int, int]:
-        """Current latitude, longitude (degE7) and altitude above mean sea level (mm)."""
-        lat, lon, alt = site_to_geodetic(tuple(self.vehicle.position), self.vehicle.flight.origin)
+    def _geodetic(self, estimate: NavigationEstimate) -> tuple[int, int, int]:
+        """The estimate's latitude, longitude (degE7) and altitude above mean sea level
+        (mm)."""
+        lat, lon, alt = site_to_geodetic(estimate.position, self.vehicle.flight.origin)
         return round(lat * 1e7), round(lon * 1e7), round(alt * 1000)
 
     def _heartbeat(self):
@@ -935,8 +945,9 @@ class AutopilotEndpoint(_Served):
         if not self.healthy:
             return self._mav.gps_raw_int_encode(t_us, mavlink2.GPS_FIX_TYPE_NO_FIX, 0, 0, 0,
                                                 0xFFFF, 0xFFFF, 0, 0xFFFF, 3)
-        lat, lon, alt = self._geodetic()
-        vn, ve, _ = site_velocity_to_ned(tuple(v.velocity))
+        estimate = v.estimate()
+        lat, lon, alt = self._geodetic(estimate)
+        vn, ve, _ = site_velocity_to_ned(estimate.velocity)
         speed = math.hypot(vn, ve)
         course = round(math.degrees(math.atan2(ve, vn)) % 360 * 100) % 36000 \
             if speed > 0.1 else 0xFFFF
@@ -946,36 +957,37 @@ class AutopilotEndpoint(_Served):
     def _global_position_int(self):
         if not self.healthy:
             return None
-        v = self.vehicle
-        lat, lon, alt = self._geodetic()
-        vn, ve, vd = site_velocity_to_ned(tuple(v.velocity))
-        heading = round(site_yaw_to_ned(v.yaw_deg) % 360 * 100) % 36000
+        estimate = self.vehicle.estimate()
+        lat, lon, alt = self._geodetic(estimate)
+        vn, ve, vd = site_velocity_to_ned(estimate.velocity)
+        heading = round(site_yaw_to_ned(estimate.yaw_deg) % 360 * 100) % 36000
         return self._mav.global_position_int_encode(
-            self._boot_ms(), lat, lon, alt, round(v.position[2] * 1000), round(vn * 100),
-            round(ve * 100), round(vd * 100), heading)
+            self._boot_ms(), lat, lon, alt, round(estimate.position[2] * 1000),
+            round(vn * 100), round(ve * 100), round(vd * 100), heading)
 
     def _local_position_ned(self):
         if not self.healthy:
             return None
-        v = self.vehicle
-        n, e, d = site_to_ned(tuple(v.position), v.home)
-        vn, ve, vd = site_velocity_to_ned(tuple(v.velocity))
+        estimate = self.vehicle.estimate()
+        n, e, d = site_to_ned(estimate.position, self.vehicle.home)
+        vn, ve, vd = site_velocity_to_ned(estimate.velocity)
         return self._mav.local_position_ned_encode(self._boot_ms(), n, e, d, vn, ve, vd)
 
     def _attitude(self):
-        v = self.vehicle
-        roll, pitch = v.attitude()
-        return self._mav.attitude_encode(self._boot_ms(), roll, pitch,
-                                         math.radians(site_yaw_to_ned(v.yaw_deg)), 0.0, 0.0,
-                                         math.radians(-v.yaw_rate_deg_s))
+        estimate = self.vehicle.estimate()
+        return self._mav.attitude_encode(self._boot_ms(), estimate.roll_rad, estimate.pitch_rad,
+                                         math.radians(site_yaw_to_ned(estimate.yaw_deg)), 0.0,
+                                         0.0, math.radians(-estimate.yaw_rate_deg_s))
 
     def _vfr_hud(self):
         v = self.vehicle
-        speed = float(math.hypot(*v.velocity[:2]))
+        estimate = v.estimate()
+        speed = float(math.hypot(*estimate.velocity[:2]))
         throttle = 0 if not v.armed or v.landed else HOVER_THROTTLE_PERCENT
-        return self._mav.vfr_hud_encode(speed, speed, round(site_yaw_to_ned(v.yaw_deg)) % 360,
-                                        throttle, v.flight.origin.alt_m + v.position[2],
-                                        v.velocity[2])
+        return self._mav.vfr_hud_encode(speed, speed,
+                                        round(site_yaw_to_ned(estimate.yaw_deg)) % 360,
+                                        throttle, v.flight.origin.alt_m + estimate.position[2],
+                                        estimate.velocity[2])
 
     def _home_position(self):
         if not self.healthy:
@@ -1101,11 +1113,11 @@ class Fleet(_Served):
     ``base_port + 10 i`` (default base 5760; base 0 lets the system pick each port, see
     :attr:`ports`).  PX4 style: it sends to UDP ``base_port + i`` (default 14540) from
     ``bind_base + i`` (default 14580; 0 lets the system pick).  ``style`` defaults to the
-    site's ``[flight] autopilot``.
+    site's ``[flight] autopilot``; ``seed`` (the run's) draws the estimates' errors.
     """
 
     def __init__(self, site: Site, *, style: Style | None = None, base_port: int | None = None,
-                 bind_base: int | None = None, host: str = "127.0.0.1"):
+                 bind_base: int | None = None, host: str = "127.0.0.1", seed: int = 0):
         style = style or site.flight.autopilot
         if style not in STYLES:
             raise ValueError(f"unknown autopilot style '{style}' (known: {', '.join(STYLES)})")
@@ -1115,6 +1127,7 @@ class Fleet(_Served):
             raise ValueError("bind_base is for the PX4 style")
         self.site = site
         self.style: Style = style
+        self.seed = seed
         self.endpoints: dict[str, AutopilotEndpoint] = {}
         self._runner: _Runner | None = None
         try:
@@ -1126,7 +1139,7 @@ class Fleet(_Served):
 
     def _endpoint(self, i: int, drone_id: str, base_port: int | None, bind_base: int | None,
                   host: str) -> AutopilotEndpoint:
-        vehicle = Vehicle.from_site(self.site, drone_id)
+        vehicle = Vehicle.from_site(self.site, drone_id, self.seed)
         if self.style == "ardupilot":
             base = ARDUPILOT_TCP_BASE if base_port is None else base_port
             port = base + ARDUPILOT_PORT_STEP * i if base else 0
@@ -1144,8 +1157,12 @@ class Fleet(_Served):
         return {d: ep.port for d, ep in self.endpoints.items()}
 
     def states(self) -> dict[str, FlightState]:
-        """Every drone's flight state (the drone camera's pose: position, yaw_deg)."""
+        """Every drone's true flight state (the drone camera's pose: position, yaw_deg)."""
         return {d: ep.flight_state() for d, ep in self.endpoints.items()}
+
+    def estimates(self) -> dict[str, NavigationEstimate]:
+        """What every drone's autopilot reports of its flight now."""
+        return {d: ep.estimate() for d, ep in self.endpoints.items()}
 
     def stats(self) -> dict[str, EndpointStats]:
         """Every drone's breach, clamp and refusal counters."""

@@ -233,6 +233,33 @@ class GeoOrigin(_Strict):
     alt_m: float = Field(200.0, description="altitude of the ground above mean sea level, m")
 
 
+class EstimateModel(_Strict):
+    """How far each simulated autopilot's state estimate (its EKF's output: what its
+    MAVLink telemetry reports and what its position loop flies on) is from the truth,
+    used by :class:`sim_bridge.vehicle.StateEstimator`.
+
+    The error is a slowly varying bias (a first-order Gauss-Markov process per axis, as
+    a GPS-aided EKF's position and a magnetometer-aided heading wander) plus white
+    noise on every report, and the report is the state of ``lag_s`` ago.  Every value
+    0 makes the reports the exact state, as the simulator had before it modelled them.
+    """
+
+    lag_s: NonNegativeFloat = Field(
+        0.05, description="the reported state is the true state this long ago (EKF "
+                          "delay plus telemetry), s")
+    position_bias_m: NonNegativeFloat = Field(
+        0.3, description="standard deviation of the slowly varying position error, per "
+                         "axis, m")
+    position_noise_m: NonNegativeFloat = Field(
+        0.05, description="white noise on every reported position, per axis, m")
+    yaw_bias_deg: NonNegativeFloat = Field(
+        1.0, description="standard deviation of the slowly varying heading error, deg")
+    attitude_noise_deg: NonNegativeFloat = Field(
+        0.3, description="white noise on every reported roll, pitch and yaw, deg")
+    bias_time_s: PositiveFloat = Field(
+        30.0, description="correlation time of the slowly varying errors, s")
+
+
 class FlightModel(_Strict):
     """How the simulated drones fly and how their simulated autopilots behave.
 
@@ -273,6 +300,8 @@ class FlightModel(_Strict):
                          "(a real ArduCopter takes about 40 s), s")
     origin: GeoOrigin = Field(default_factory=GeoOrigin,
                               description="geodetic position of the site origin")
+    estimate: EstimateModel = Field(default_factory=EstimateModel,
+                                    description="the autopilots' state-estimate errors")
 
     @model_validator(mode="after")
     def _altitudes_ordered(self) -> "FlightModel":

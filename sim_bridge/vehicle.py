@@ -25,6 +25,16 @@ Touching the ground stops the vehicle at once (the one place the acceleration li
 not hold).  External setpoints, position targets included, must keep coming: after
 ``setpoint_timeout_s`` without one the vehicle brakes and holds where it is.
 
+State estimate: what the autopilot knows of its own flight is its estimate
+(:class:`StateEstimator`, the site's ``[flight.estimate]``): the true state of ``lag_s``
+ago plus a slowly varying bias and white noise.  Its MAVLink telemetry reports the
+estimate (:meth:`Vehicle.estimate`), never the truth, and the vehicle flies in the
+estimate's frame, as a real autopilot's position loop flies on its EKF: setpoints,
+holds, takeoff altitudes and landing points are where the estimate says, so a vehicle
+holding a setpoint reports being there and is truly off by the bias (the loop flies on
+the current biased state: the lag is the telemetry's, and the loop's bandwidth filters
+the white noise).  The geofence and the ground are the truth's.
+
 Geofence: the site bounds grown by ``fence_margin_m``, up to ``max_altitude_m``, and
 ``min_altitude_m`` as a floor while flying (not while taking off or landing).  The
 vehicle never leaves it: targets outside are clamped (and counted in
@@ -38,11 +48,13 @@ from __future__ import annotations
 import enum
 import logging
 import math
+import zlib
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
-from .site import Bounds, FlightModel, GeoOrigin, Site
+from .site import Bounds, EstimateModel, FlightModel, GeoOrigin, Site
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +77,9 @@ EMERGENCY_DECEL_FRACTION = 0.5
 TAKEOFF_TOLERANCE_M = 0.10  # a takeoff is complete this close to its altitude
 TOUCHDOWN_SPEED_M_S = 0.3  # the landing descent slows to this just above the ground
 CLAMP_LOG_INTERVAL_S = 1.0  # at most one clamp warning per second per vehicle
+#: The estimate's random stream is keyed by this and the drone's id, apart from the
+#: world's streams (:class:`sim_bridge.world.World`) of the same seed.
+ESTIMATE_STREAM_KEY = zlib.crc32(b"autopilot state estimate")
 
 
 # -- frame conversions ------------------------------------------------------------------
@@ -128,6 +143,113 @@ def geodetic_to_site(lat_deg: float, lon_deg: float, alt_m: float,
     x = (math.radians(lon_deg - origin.lon_deg)
          * EARTH_RADIUS_M * math.cos(math.radians(origin.lat_deg)))
     return (x, y, alt_m - origin.alt_m)
+
+
+def tilt_for(acceleration, yaw_deg: float) -> tuple[float, float]:
+    """(roll, pitch) in radians, MAVLink body convention (roll right-wing down, pitch
+    nose up): the tilt with which a quadrotor heading ``yaw_deg`` (site) produces the
+    site ``acceleration`` (east, north, up)."""
+    heading = math.radians(site_yaw_to_ned(yaw_deg))
+    a_east, a_north, a_up = (float(a) for a in acceleration)
+    forward = a_north * math.cos(heading) + a_east * math.sin(heading)
+    right = -a_north * math.sin(heading) + a_east * math.cos(heading)
+    lift = max(GRAVITY_M_S2 + a_up, 1e-3)
+    return math.atan2(right, lift), -math.atan2(forward, lift)
+
+
+# -- state estimate ---------------------------------------------------------------------
+def estimate_rng(seed: int, drone_id: str) -> np.random.Generator:
+    """The generator of one drone's estimate errors in the run of ``seed``: keyed by the
+    drone's id, so that the other drones and the world's streams do not move it."""
+    key = zlib.crc32(drone_id.encode("utf-8"))
+    return np.random.default_rng(np.random.SeedSequence(
+        seed, spawn_key=(ESTIMATE_STREAM_KEY, key)))
+
+
+@dataclass(frozen=True)
+class NavigationEstimate:
+    """What an autopilot believes of its own flight, in the site frame: what its
+    telemetry reports (positions in metres, yaw in degrees CCW from +x, roll and pitch
+    in radians in the MAVLink body convention)."""
+
+    time: float
+    position: Point3
+    velocity: Point3
+    yaw_deg: float
+    yaw_rate_deg_s: float
+    roll_rad: float
+    pitch_rad: float
+
+
+class StateEstimator:
+    """An autopilot's state estimate of a vehicle's true state (the site's
+    ``[flight.estimate]``, :class:`sim_bridge.site.EstimateModel`).
+
+    :meth:`record` takes the true state after every physics step; :meth:`estimate` is
+    the true state ``lag_s`` before the latest one (linearly interpolated between
+    steps; the first state before there is that much history) plus the bias and the
+    white noise of the latest step.  The bias is a first-order Gauss-Markov process per
+    position axis and for the heading, stationary from the start (standard deviations
+    ``position_bias_m``, ``yaw_bias_deg``; correlation time ``bias_time_s``), advanced
+    exactly over each step's length, so the errors do not depend on the step size's
+    history; the white noise (``position_noise_m``, ``attitude_noise_deg`` on roll,
+    pitch and yaw) is drawn anew every step.  The velocity is reported lagged but
+    without an error of its own: the bias's rate is negligible at correlation times of
+    tens of seconds.  Every value 0 reports the latest true state exactly.
+    """
+
+    def __init__(self, model: EstimateModel, rng: np.random.Generator):
+        self.model = model
+        self._rng = rng
+        self.position_bias = model.position_bias_m * rng.standard_normal(3)
+        self.yaw_bias_deg = model.yaw_bias_deg * float(rng.standard_normal())
+        self._position_noise = np.zeros(3)
+        self._attitude_noise_deg = np.zeros(3)  # roll, pitch, yaw
+        # (time, position, velocity, acceleration, yaw_deg, yaw_rate_deg_s), oldest first
+        self._history: deque[tuple] = deque()
+
+    def record(self, time: float, position: np.ndarray, velocity: np.ndarray,
+               acceleration: np.ndarray, yaw_deg: float, yaw_rate_deg_s: float) -> None:
+        """The true state after a physics step (times strictly increasing)."""
+        m = self.model
+        if self._history:
+            decay = math.exp(-(time - self._history[-1][0]) / m.bias_time_s)
+            spread = math.sqrt(1.0 - decay * decay)
+            drift = self._rng.standard_normal(4)
+            self.position_bias = decay * self.position_bias \
+                + m.position_bias_m * spread * drift[:3]
+            self.yaw_bias_deg = decay * self.yaw_bias_deg + m.yaw_bias_deg * spread * drift[3]
+            white = self._rng.standard_normal(6)
+            self._position_noise = m.position_noise_m * white[:3]
+            self._attitude_noise_deg = m.attitude_noise_deg * white[3:]
+        self._history.append((time, position.copy(), velocity.copy(), acceleration.copy(),
+                              yaw_deg, yaw_rate_deg_s))
+        # keep the newest state at or before (now - lag), and everything after it
+        target = time - m.lag_s
+        while len(self._history) > 1 and self._history[1][0] <= target:
+            self._history.popleft()
+
+    def _lagged(self) -> tuple:
+        """The true state ``lag_s`` before the latest one."""
+        target = self._history[-1][0] - self.model.lag_s
+        older = self._history[0]
+        if len(self._history) == 1 or older[0] >= target:
+            return older
+        newer = self._history[1]
+        f = (target - older[0]) / (newer[0] - older[0])
+        t, p, v, a = (older[i] + f * (newer[i] - older[i]) for i in range(4))
+        yaw = wrap_deg(older[4] + f * wrap_deg(newer[4] - older[4]))
+        return t, p, v, a, yaw, older[5] + f * (newer[5] - older[5])
+
+    def estimate(self) -> NavigationEstimate:
+        """The autopilot's estimate now (the time is the latest step's)."""
+        _, p, v, a, yaw, yaw_rate = self._lagged()
+        roll, pitch = tilt_for(a, yaw)
+        noise = np.radians(self._attitude_noise_deg)
+        return NavigationEstimate(
+            self._history[-1][0], tuple(map(float, p + self.position_bias + self._position_noise)),
+            tuple(map(float, v)), wrap_deg(yaw + self.yaw_bias_deg + self._attitude_noise_deg[2]),
+            float(yaw_rate), roll + float(noise[0]), pitch + float(noise[1]))
 
 
 # -- geofence ---------------------------------------------------------------------------
@@ -264,7 +386,7 @@ class Vehicle:
     """
 
     def __init__(self, drone_id: str, home: tuple[float, float], yaw_deg: float,
-                 fence: Geofence, flight: FlightModel | None = None):
+                 fence: Geofence, flight: FlightModel | None = None, seed: int = 0):
         if not fence.contains_ground_point(*home):
             raise ValueError(f"drone '{drone_id}' home {list(home)} is outside the geofence")
         self.drone_id = drone_id
@@ -292,14 +414,17 @@ class Vehicle:
         self._land_xy = self._p[:2].copy()
         self._above_floor = False
         self._last_clamp_log = -math.inf
+        self._estimator = StateEstimator(self.flight.estimate, estimate_rng(seed, drone_id))
+        self._record()
 
     @classmethod
-    def from_site(cls, site: Site, drone_id: str) -> Vehicle:
-        """The vehicle of one of the site's drones, with the site's flight model."""
+    def from_site(cls, site: Site, drone_id: str, seed: int = 0) -> Vehicle:
+        """The vehicle of one of the site's drones, with the site's flight model; its
+        estimate's errors are those of the run of ``seed``."""
         for spec in site.drones:
             if spec.id == drone_id:
                 return cls(spec.id, spec.start[:2], spec.yaw_deg,
-                           Geofence.for_site(site.bounds, site.flight), site.flight)
+                           Geofence.for_site(site.bounds, site.flight), site.flight, seed)
         raise KeyError(f"site '{site.name}' has no drone '{drone_id}' "
                        f"(drones: {', '.join(d.id for d in site.drones) or 'none'})")
 
@@ -371,13 +496,12 @@ class Vehicle:
 
     def attitude(self) -> tuple[float, float]:
         """(roll, pitch) in radians, MAVLink body convention (roll right-wing down,
-        pitch nose up): the tilt that produces the current horizontal acceleration."""
-        heading = math.radians(site_yaw_to_ned(self._yaw))
-        a_north, a_east, a_up = self._a[1], self._a[0], self._a[2]
-        forward = a_north * math.cos(heading) + a_east * math.sin(heading)
-        right = -a_north * math.sin(heading) + a_east * math.cos(heading)
-        lift = max(GRAVITY_M_S2 + a_up, 1e-3)
-        return math.atan2(right, lift), -math.atan2(forward, lift)
+        pitch nose up): the tilt that produces the current acceleration."""
+        return tilt_for(self._a, self._yaw)
+
+    def estimate(self) -> NavigationEstimate:
+        """The autopilot's estimate of its flight (what its telemetry reports)."""
+        return self._estimator.estimate()
 
     # -- commands ---------------------------------------------------------------------------
     def arm(self) -> None:
@@ -428,7 +552,7 @@ class Vehicle:
             raise ValueError(f"a takeoff ends in GUIDED or HOLD, not {then.name}")
         if not math.isfinite(altitude):
             raise ValueError(f"takeoff altitude must be finite, got {altitude}")
-        start = self._stopping_point() if not self._landed else self._p.copy()
+        start = self._stopping_point() if not self._landed else self._navigated()
         target, outside = self.fence.clamp_target(np.array([start[0], start[1], altitude]))
         if outside:
             self._note_clamp(f"takeoff altitude {altitude:.1f} m is outside the geofence "
@@ -473,6 +597,11 @@ class Vehicle:
         n = math.ceil(dt / self._dt_max - 1e-9)
         for _ in range(n):
             self._substep(dt / n)
+            self._record()
+
+    def _record(self) -> None:
+        self._estimator.record(self._time, self._p, self._v, self._a, self._yaw,
+                               self._yaw_rate)
 
     def _substep(self, h: float) -> None:
         self._time += h
@@ -507,7 +636,7 @@ class Vehicle:
         """Commanded velocity (site frame) and yaw rate (deg/s) for the current goal."""
         if self._mode is Mode.LAND:
             v = np.zeros(3)
-            v[:2] = self._approach(np.append(self._land_xy - self._p[:2], 0.0))[:2]
+            v[:2] = self._approach(np.append(self._land_xy - self._navigated()[:2], 0.0))[:2]
             planned = PLANNED_DECEL_FRACTION * self.flight.max_accel_m_s2
             v[2] = -max(TOUCHDOWN_SPEED_M_S,
                         min(self.flight.land_speed_m_s, math.sqrt(2 * planned * self._p[2])))
@@ -515,13 +644,15 @@ class Vehicle:
         goal = self._goal
         if goal is None:
             return np.zeros(3), 0.0
+        here = self._navigated()
+        heading = self._yaw + self._estimator.yaw_bias_deg
         v = np.zeros(3)
         if goal.position is not None:
-            v += self._approach(goal.position - self._p)
+            v += self._approach(goal.position - here)
         if goal.velocity is not None:
             v += goal.velocity
         if goal.yaw_deg is not None:
-            rate = self.flight.yaw_gain * wrap_deg(goal.yaw_deg - self._yaw)
+            rate = self.flight.yaw_gain * wrap_deg(goal.yaw_deg - heading)
         else:
             rate = goal.yaw_rate_deg_s or 0.0
         return v, rate
@@ -614,7 +745,7 @@ class Vehicle:
 
     def _check_takeoff_done(self) -> None:
         climb = self.climbing_to
-        if climb is not None and abs(self._p[2] - climb) <= TAKEOFF_TOLERANCE_M:
+        if climb is not None and abs(self._navigated()[2] - climb) <= TAKEOFF_TOLERANCE_M:
             self.set_mode(self._after_takeoff)
 
     def _check_setpoint_loss(self) -> None:
@@ -635,12 +766,17 @@ class Vehicle:
     def _hold_here(self) -> None:
         self._goal = None if self._landed else _Goal(position=self._stopping_point())
 
+    def _navigated(self) -> np.ndarray:
+        """Where the vehicle's own position loop believes it is: the frame it flies in
+        (see the module docstring)."""
+        return self._p + self._estimator.position_bias
+
     def _stopping_point(self) -> np.ndarray:
-        """Where the vehicle comes to rest braking at the planned deceleration (inside
-        the fence, above the floor while flying)."""
+        """Where the vehicle comes to rest braking at the planned deceleration, in the
+        frame it flies in (inside the fence, above the floor while flying)."""
         planned = PLANNED_DECEL_FRACTION * self.flight.max_accel_m_s2
         speed = float(np.linalg.norm(self._v))
-        point = self._p + self._v * speed / (2 * planned)
+        point = self._navigated() + self._v * speed / (2 * planned)
         lo = self.fence.lower(self._floor_active())
         hi = self.fence.upper()
         return np.clip(point, lo + TARGET_STANDOFF_M, hi - TARGET_STANDOFF_M)

@@ -43,7 +43,12 @@ def site_file(tmp_path, **flight) -> str:
     settings = {"fence_margin_m": 1.0, "max_altitude_m": 10.0, "health_delay_s": 0.3,
                 "max_accel_m_s2": 8.0, "velocity_time_constant_s": 0.15, "position_gain": 3.0,
                 "land_speed_m_s": 3.0, **flight}
+    # the MAVLink conventions are checked on an exact estimate; a site's own is tested
+    # in test_vehicle.py and below
+    estimate = {"lag_s": 0, "position_bias_m": 0, "position_noise_m": 0, "yaw_bias_deg": 0,
+                "attitude_noise_deg": 0, **settings.pop("estimate", {})}
     table = "\n".join(f"{k} = {json.dumps(v)}" for k, v in settings.items())
+    table += "\n[flight.estimate]\n" + "\n".join(f"{k} = {v}" for k, v in estimate.items())
     path = tmp_path / "yard.toml"
     path.write_text(f"""
 name = "yard"

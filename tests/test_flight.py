@@ -20,12 +20,15 @@ from drone_agent.flight import (
     mavlink,
 )
 from sim_bridge.autopilot import AutopilotEndpoint
-from sim_bridge.site import FlightModel
+from sim_bridge.site import EstimateModel, FlightModel
 from sim_bridge.vehicle import Geofence, Vehicle
 
 # Fast vehicles and a short start-up, so that every flight takes seconds.
+# An exact state estimate: these tests check the link, not the estimate (test_vehicle.py).
 FLIGHT = FlightModel(health_delay_s=0.5, max_speed_m_s=8.0, max_accel_m_s2=8.0,
-                     land_speed_m_s=3.0, velocity_time_constant_s=0.1, position_gain=3.0)
+                     land_speed_m_s=3.0, velocity_time_constant_s=0.1, position_gain=3.0,
+                     estimate=EstimateModel(lag_s=0, position_bias_m=0, position_noise_m=0,
+                                            yaw_bias_deg=0, attitude_noise_deg=0))
 FENCE = Geofence(-50.0, 50.0, -50.0, 50.0, 1.0, 30.0)
 
 

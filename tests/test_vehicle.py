@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from sim_bridge.site import FlightModel, GeoOrigin, load_site
+from sim_bridge.site import EstimateModel, FlightModel, GeoOrigin, load_site
 from sim_bridge.vehicle import (EARTH_RADIUS_M, TARGET_STANDOFF_M, Geofence, Mode, Setpoint,
                                 Vehicle, VehicleError, geodetic_to_site, ned_to_site,
                                 ned_velocity_to_site, ned_yaw_to_site, site_to_geodetic,
@@ -15,10 +15,14 @@ FENCE = Geofence(x_min=-5.0, x_max=55.0, y_min=-5.0, y_max=25.0, min_altitude=2.
                  max_altitude=30.0)
 HOME = (10.0, 10.0)
 DT = 0.01
+# The flight's own tests fly on the exact state; the estimate's tests say theirs.
+EXACT = EstimateModel(lag_s=0, position_bias_m=0, position_noise_m=0, yaw_bias_deg=0,
+                      attitude_noise_deg=0)
 
 
-def make_vehicle(**flight) -> Vehicle:
-    return Vehicle("d1", HOME, 0.0, FENCE, FlightModel(**flight))
+def make_vehicle(seed: int = 0, drone_id: str = "d1", **flight) -> Vehicle:
+    return Vehicle(drone_id, HOME, 0.0, FENCE, FlightModel(**{"estimate": EXACT, **flight}),
+                   seed)
 
 
 def airborne(altitude: float = 5.0, **flight) -> Vehicle:
@@ -316,3 +320,93 @@ def test_vehicle_from_site_starts_landed_at_its_home():
     assert state.position == (92.0, 13.5, 0.0) and state.yaw_deg == 180.0
     assert state.landed and not state.armed and state.mode is Mode.STANDBY
     assert v.fence == Geofence(-5.0, 102.0, -5.0, 32.0, 2.0, 40.0)
+
+
+# -- state estimate ---------------------------------------------------------------------
+def estimate_errors(v: Vehicle, seconds: float, every: float = 0.5) -> np.ndarray:
+    """Rows (x, y, z, yaw in degrees) of estimate minus truth, every ``every`` s of a
+    vehicle hovering where it is."""
+    rows = []
+    for _ in range(round(seconds / every)):
+        fly(v, every)
+        est, truth = v.estimate(), v.state()
+        rows.append([*np.subtract(est.position, truth.position),
+                     wrap_deg(est.yaw_deg - truth.yaw_deg)])
+    return np.asarray(rows)
+
+
+def test_the_estimate_errs_by_the_configured_bias():
+    # bias only, correlated over 2 s: 400 s give about 100 independent draws per axis
+    v = airborne(estimate=EstimateModel(lag_s=0, position_bias_m=0.3, position_noise_m=0,
+                                        yaw_bias_deg=1.5, attitude_noise_deg=0,
+                                        bias_time_s=2.0))
+    errors = estimate_errors(v, 400.0)
+    assert np.std(errors[:, :3], axis=0) == pytest.approx([0.3] * 3, rel=0.3)
+    assert np.std(errors[:, 3]) == pytest.approx(1.5, rel=0.3)
+    # slowly varying: half a second apart the errors are nearly the same (e^-0.25 = 0.78)
+    x = errors[:, 0]
+    assert np.corrcoef(x[:-1], x[1:])[0, 1] > 0.6
+
+
+def test_the_estimate_errs_by_the_configured_white_noise():
+    v = airborne(estimate=EstimateModel(lag_s=0, position_bias_m=0, position_noise_m=0.1,
+                                        yaw_bias_deg=0, attitude_noise_deg=0.5))
+    errors = estimate_errors(v, 100.0, every=0.2)
+    assert np.std(errors[:, :3], axis=0) == pytest.approx([0.1] * 3, rel=0.25)
+    assert np.std(errors[:, 3]) == pytest.approx(0.5, rel=0.25)
+    x = errors[:, 0]
+    assert abs(np.corrcoef(x[:-1], x[1:])[0, 1]) < 0.3  # white: no memory
+
+
+def test_the_estimate_is_the_state_of_lag_s_ago():
+    lag = 0.08
+    v = airborne(estimate=EstimateModel(lag_s=lag, position_bias_m=0, position_noise_m=0,
+                                        yaw_bias_deg=0, attitude_noise_deg=0))
+    fly(v, 3.0, Setpoint(velocity=(2.0, 0.0, 0.0), yaw_rate_deg_s=20.0))  # steady: 2 m/s, 20 deg/s
+    est, truth = v.estimate(), v.state()
+    assert est.time == pytest.approx(truth.time)
+    assert np.subtract(truth.position, est.position) == pytest.approx([2.0 * lag, 0, 0],
+                                                                      abs=1e-3)
+    assert wrap_deg(truth.yaw_deg - est.yaw_deg) == pytest.approx(20.0 * lag, abs=1e-3)
+    assert est.velocity == pytest.approx(truth.velocity, abs=1e-3)
+
+
+def test_the_estimate_reproduces_from_the_seed_and_drone():
+    noisy = {"estimate": EstimateModel()}
+
+    def track(seed, drone_id="d1"):
+        v = make_vehicle(seed, drone_id, **noisy)
+        v.arm()
+        v.takeoff(5.0, then=Mode.GUIDED)
+        fly(v, 5.0)
+        return v.estimate()
+
+    assert track(1) == track(1)
+    assert track(1) != track(2) and track(1) != track(1, "d2")
+
+
+def test_an_exact_estimate_reports_the_state():
+    v = airborne()
+    fly(v, 2.0, Setpoint(velocity=(3.0, -1.0, 0.5), yaw_rate_deg_s=15.0))
+    est, truth = v.estimate(), v.state()
+    assert (est.position, est.velocity, est.yaw_deg) == (truth.position, truth.velocity,
+                                                         truth.yaw_deg)
+    assert (est.roll_rad, est.pitch_rad) == v.attitude()
+    assert est.yaw_rate_deg_s == v.yaw_rate_deg_s
+
+
+def test_setpoints_are_flown_in_the_estimates_frame():
+    # like a real autopilot's position loop on its EKF: the report reaches the target,
+    # the true vehicle is off by the estimate's bias
+    # (a bias that barely drifts in the test's 15 s: the loop follows a drifting one
+    # with its own lag)
+    v = airborne(estimate=EstimateModel(lag_s=0.05, position_bias_m=0.5, position_noise_m=0,
+                                        yaw_bias_deg=2.0, attitude_noise_deg=0,
+                                        bias_time_s=1e4))
+    target = (20.0, 12.0, 6.0)
+    fly(v, 15.0, Setpoint(position=target, yaw_deg=45.0))
+    est, truth = v.estimate(), v.state()
+    assert est.position == pytest.approx(target, abs=0.02)
+    assert est.yaw_deg == pytest.approx(45.0, abs=0.05)
+    off = np.subtract(truth.position, est.position)
+    assert np.linalg.norm(off) > 0.05  # the bias: 3 axes of std 0.5 are all this small rarely
