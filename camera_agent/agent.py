@@ -11,6 +11,10 @@ and, before fusing each frame, recomputes its neighbours from the poses no older
 ``pose_max_age`` and (un)subscribes accordingly.  A drone without a fresh pose is not in
 the graph.
 
+A drone's own camera pose is its flight's: its agent hands the tracker the camera where
+its autopilot's telemetry says it is (``own_pose``), never the pose in the simulator's
+sensor frame, which a static camera uses (a static camera's pose is its calibration).
+
 A classifying camera (every drone; every static camera of the static baseline) also runs
 :class:`drone_agent.sharing.SharedBeliefs` (issue 7): after each frame's fuse it fuses
 its classifier outputs, publishes its own evidence on ``belief/<cam>``, takes its peers'
@@ -61,15 +65,22 @@ class CameraAgent:
                  deadline_ms: float = 100.0, realtime: bool = False, max_age_ms: float = 500.0,
                  pose_max_age_s: float = 2.0, shared=None, on_estimates=None,
                  faults: LinkFaults = LinkFaults(), video: VideoCamera | None = None,
-                 frames: int | None = None):
+                 frames: int | None = None, own_pose=None):
         """``video``: a real camera (its frames, detector and calibration) instead of the
         simulator's sensor frames, for at most ``frames`` frames; it runs in real time
         (nobody steps its frames) and does not classify.  ``faults``: injected on what it
-        sends its neighbours (tests and benchmarks)."""
+        sends its neighbours (tests and benchmarks).  ``own_pose``: a drone's, required:
+        a callable giving its (position, yaw in degrees) from its flight telemetry now,
+        or None while it has none."""
         static, drones = [c.id for c in site.cameras], [d.id for d in site.drones]
         if camera_id not in static + drones:
             known = ", ".join(static + drones)
             raise SiteError(f"{site.name}: no camera or drone {camera_id!r} (known: {known})")
+        if camera_id in drones and own_pose is None:
+            raise SiteError(f"{camera_id} is a drone: its camera's pose comes from its "
+                            "flight telemetry (run it with `ommatidia drone`)")
+        self.drone_spec = next((d for d in site.drones if d.id == camera_id), None)
+        self.own_pose = own_pose
         self.site, self.camera_id, self.settings = site, camera_id, settings
         self.drones = [d for d in drones if d != camera_id]
         self.neighbours = site.neighbours_of(camera_id) if camera_id in static else []
@@ -322,9 +333,14 @@ class CameraAgent:
                 return
             if s.frame <= self.frame:
                 return  # the simulator's resend of a frame this agent has observed
+            cam = self._camera(s)
+            if cam is None:
+                self.dropped += 1
+                say(f"{self.camera_id}: dropped sensor frame {s.frame}: no flight "
+                    "telemetry yet to place it with")
+                return
             start = time.perf_counter()
             frame = s.frame
-            cam = PinholeCamera(s.focal, s.cx, s.cy, s.width, s.height, s.rotation, s.position)
             self.tracker.observe(s.frame, s.time, cam, s.boxes, s.depth, s.features)
         pub_tracks.put(encode(self.tracker.outgoing()))
         computing = time.perf_counter() - start
@@ -352,6 +368,17 @@ class CameraAgent:
             beliefs=beliefs)))
         if self.on_estimates is not None:
             self.on_estimates(est)
+
+    def _camera(self, s) -> PinholeCamera | None:
+        """The camera a sensor frame was taken with as this agent knows it: a static
+        camera's from the frame (its calibration), a drone's at its own telemetry's
+        pose, with its mount and intrinsics from the site's drone spec (None while it
+        has no telemetry: a drone's agent joins the mesh once it has flown)."""
+        if self.drone_spec is None:
+            return PinholeCamera(s.focal, s.cx, s.cy, s.width, s.height, s.rotation,
+                                 s.position)
+        pose = self.own_pose()
+        return None if pose is None else self.drone_spec.model(*pose)
 
     def _follow_graph(self) -> None:
         """Subscribe to the tracks of exactly the current neighbours."""

@@ -24,6 +24,13 @@ wherever the drone is; a setpoint outside the geofence is never sent (clamped in
 Frames: the autopilot's LOCAL_NED origin is the drone's home, its start x, y on the
 ground (what a vehicle switched on at its start position reports); everything else
 here is in the site frame (:mod:`sim_bridge.vehicle` has the conversions).
+
+Pose: all the drone knows of where it is is its autopilot's telemetry, an estimate
+(lagged and noisy; in the simulator the site's ``[flight.estimate]``).  The MPC flies on
+it, the drone publishes it for the graph, and its tracker places what its camera sees
+with the camera there (eq. 2's R_j(k), T_j(k): the latest LOCAL_POSITION_NED and
+ATTITUDE yaw when the frame is observed, with the mount of the site's drone spec),
+never with the pose in the simulator's sensor frame.
 """
 
 from __future__ import annotations
@@ -96,6 +103,12 @@ class Flight:
             return None
         return (np.array(ned_to_site(ned, self.home)), np.array(ned_velocity_to_site(vel)),
                 ned_yaw_to_site(math.degrees(yaw)))
+
+    def pose(self) -> tuple[np.ndarray, float] | None:
+        """(position, yaw_deg) from the latest telemetry, None before any: where the
+        drone's camera is, as the drone knows it."""
+        state = self.state()
+        return None if state is None else (state[0], state[2])
 
     def wait_state(self, timeout_s: float) -> tuple[np.ndarray, np.ndarray, float] | None:
         """:meth:`state` once telemetry has come (None if none within ``timeout_s``)."""
@@ -296,7 +309,7 @@ def run_drone(site: Site, drone_id: str, url: str, settings: MeshSettings | None
         shared = SharedBeliefs(drone_id, site.classifier_params().classes,
                                [d for d in team if d != drone_id], freeze_at)
         tracking = CameraAgent(site, drone_id, settings, deadline_ms, shared=shared,
-                               faults=faults)
+                               faults=faults, own_pose=flight.pose)
         if chooser is not None:
             tracking.on_estimates = lambda est: views.put(
                 chooser.decide(tracking.drone_poses(), est, shared))

@@ -84,7 +84,7 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
     config = config or site.tracker_config()
     drone_ids = [d.id for d in site.drones[:drones]]
     world = World(site, seed, frames, drone_ids)
-    fleet = InProcessFleet(site, drone_ids) if drone_ids else None
+    fleet = InProcessFleet(site, drone_ids, seed) if drone_ids else None
     classifiers = [c.id for c in site.cameras] if static_baseline else drone_ids
     perception = None
     if classifiers and mode != "centralized":
@@ -120,17 +120,20 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
             truth, sensed = world.step(fleet.cameras() if fleet is not None else None)
             if fleet is not None or k == 0:  # without drones the graph never changes
                 neighbours = _neighbours(site, mode, fleet, cam_ids)
+            # a drone places what it sees where its own telemetry says it is
+            known = {c: s.camera for c, s in sensed.items()} | (
+                fleet.estimated_cameras() if fleet is not None else {})
+            observations = {c: (known[c], s.boxes, s.depth, s.features)
+                            for c, s in sensed.items()}
             t1 = time.perf_counter()
             if mode == "centralized":
-                central.step(truth.frame, truth.time, [
-                    (s.camera, s.boxes, s.depth, s.features) for s in sensed.values()])
+                central.step(truth.frame, truth.time, list(observations.values()))
                 shared = central.estimates()
                 estimates = {c: shared for c in cam_ids}
                 network = (shared.global_ids, shared.x[:, :2])
             else:
                 frame_bytes, frame_trackers = distributed_step(
-                    trackers, neighbours, truth.frame, truth.time,
-                    {c: (s.camera, s.boxes, s.depth, s.features) for c, s in sensed.items()})
+                    trackers, neighbours, truth.frame, truth.time, observations)
                 sent_bytes, sent_trackers = sent_bytes + frame_bytes, sent_trackers + frame_trackers
                 estimates = {c: trackers[c].estimates() for c in cam_ids}
                 network = None

@@ -10,8 +10,11 @@ down: every token vanishes) the sequence holds until the mesh is back.  With
 ``realtime`` it publishes at the site's frame rate whatever the agents do.
 
 With ``mavlink`` it also plays every drone's autopilot (:class:`sim_bridge.autopilot.Fleet`:
-a MAVLink endpoint per drone, flying in real time) and publishes each drone camera's
-frame from wherever that drone is when the frame is taken.  The pacing then also waits
+a MAVLink endpoint per drone, flying in real time, its state estimate's errors drawn
+from the run's seed) and publishes each drone camera's frame as seen from wherever that
+drone truly is when the frame is taken; the pose the frame carries is the one its
+autopilot estimates then (no agent is sent the truth, and a drone's agent uses its own
+telemetry's anyway).  The pacing then also waits
 for every drone whose agent is alive (liveliness), so a drone agent that is still taking
 off does not hold the cameras back, and is waited for once it tracks; and frames never
 come faster than the site's frame rate, since the vehicles' clock is the wall clock.
@@ -52,10 +55,11 @@ SUBSCRIBERS_WAIT_S = 10.0
 SENSOR_RESEND_S = 1.0
 
 
-def sensor_message(frame) -> SensorMessage:
+def sensor_message(frame, camera=None) -> SensorMessage:
     """A :class:`SensorFrame` as the wire message (float64 kept: agents must see what the
-    in-process pipeline sees)."""
-    cam = frame.camera
+    in-process pipeline sees), with the pose of ``camera`` when given (a drone's: where
+    its autopilot estimates it is) instead of the one the frame was rendered from."""
+    cam = frame.camera if camera is None else camera
     return SensorMessage(camera_id=frame.camera_id, frame=frame.frame, time=frame.time,
                          focal=cam.focal, cx=cam.cx, cy=cam.cy, width=cam.width,
                          height=cam.height, rotation=cam.rotation, position=cam.position,
@@ -126,7 +130,7 @@ def run_sim(site: Site, seed: int, frames: int | None, settings: MeshSettings,
     if drones:
         try:
             autopilots = AutopilotFleet(site, style=mavlink.style, base_port=mavlink.base_port,
-                                        host=mavlink.host).start()
+                                        host=mavlink.host, seed=seed).start()
         except OSError as err:
             raise MeshError(f"sim: cannot serve the drones' MAVLink endpoints: {err}") from None
         say("sim: autopilots (" + autopilots.style + ") " + ", ".join(
@@ -149,13 +153,16 @@ def _report_flight(autopilots: AutopilotFleet) -> None:
             f"{st.rejected_commands}")
 
 
-def _drone_cameras(site: Site, autopilots: AutopilotFleet | None) -> dict:
-    """Each drone's camera where its vehicle is now."""
+def _drone_cameras(site: Site, autopilots: AutopilotFleet | None) -> tuple[dict, dict]:
+    """Each drone's camera where its vehicle truly is now (to render from), and where
+    its autopilot estimates it is (the pose its frame carries)."""
     if autopilots is None:
-        return {}
+        return {}, {}
     specs = {d.id: d for d in site.drones}
-    return {d: specs[d].model(np.asarray(st.position, float), st.yaw_deg)
-            for d, st in autopilots.states().items()}
+    return ({d: specs[d].model(np.asarray(st.position, float), st.yaw_deg)
+             for d, st in autopilots.states().items()},
+            {d: specs[d].model(np.asarray(est.position, float), est.yaw_deg)
+             for d, est in autopilots.estimates().items()})
 
 
 def _wait_for_the_mesh(changed: threading.Condition, gone: set[str], wanted: set[str],
@@ -274,8 +281,10 @@ def _serve(site, world, name, cams, settings, wait_agents_s, step_timeout_s, rea
                 break
             _wait_for_the_mesh(changed, gone, set(cams), stop, wait_agents_s, f"frame {k}")
             started = time.monotonic()
-            truth, sensed = world.step(_drone_cameras(site, autopilots))
-            frames_out = {c: encode_sensor(sensor_message(f)) for c, f in sensed.items()}
+            rendered, estimated = _drone_cameras(site, autopilots)
+            truth, sensed = world.step(rendered)
+            frames_out = {c: encode_sensor(sensor_message(f, estimated.get(c)))
+                          for c, f in sensed.items()}
             with changed:
                 waiting_for = live()
             published = time.monotonic()

@@ -251,3 +251,104 @@ def test_flying_drones_reach_their_viewpoints_and_join_the_tracking():
     assert ground(flying)["fn"] < ground(static)["fn"]
     assert ground(flying)["fp"] <= ground(static)["fp"]
     assert ground(flying)["mota"] >= ground(static)["mota"]
+
+
+# -- the drone's pose is its own estimate ---------------------------------------------------
+EXACT = {"lag_s": 0, "position_bias_m": 0, "position_noise_m": 0, "yaw_bias_deg": 0,
+         "attitude_noise_deg": 0}
+
+
+def _tracked_cameras(monkeypatch, site, frames=12):
+    """Run collaborative with both drones: (drone, camera) each drone's tracker observed
+    with, in order, and per frame the fleet's true and estimated cameras then."""
+    import services.pipeline as pipeline
+    from camera_agent.manager import CameraTracker
+    used, fleets = [], []
+
+    class Recording(pipeline.InProcessFleet):
+        def __init__(self, *args):
+            super().__init__(*args)
+            fleets.append(self)
+            self.moments = []
+
+        def cameras(self):
+            true = super().cameras()
+            self.moments.append((true, self.estimated_cameras()))
+            return true
+
+    observe = CameraTracker.observe
+
+    def recording_observe(self, frame, time, camera, *rest):
+        if self.camera_id in ("drone1", "drone2"):
+            used.append((self.camera_id, camera))
+        return observe(self, frame, time, camera, *rest)
+
+    monkeypatch.setattr(pipeline, "InProcessFleet", Recording)
+    monkeypatch.setattr(CameraTracker, "observe", recording_observe)
+    run_scene(site, "collaborative", 3, frames, drones=2, policy="hover")
+    return used, fleets[0].moments
+
+
+def _pose(camera):
+    return np.concatenate([camera.rotation.ravel(), camera.position])
+
+
+def test_a_drones_tracker_places_detections_with_its_estimated_pose(monkeypatch):
+    used, moments = _tracked_cameras(monkeypatch, load_site("street-busy"))
+    assert len(used) == 2 * len(moments) == 24
+    for k, (drone, camera) in enumerate(used):
+        true, estimated = (moment[drone] for moment in moments[k // 2])
+        assert np.array_equal(_pose(camera), _pose(estimated))
+        assert not np.allclose(_pose(camera), _pose(true), atol=1e-3)
+
+
+def test_with_an_exact_estimate_a_drones_tracker_has_the_true_pose(monkeypatch):
+    site = load_site("street-busy")
+    flight = site.flight.model_copy(update={
+        "estimate": site.flight.estimate.model_copy(update=EXACT)})
+    used, moments = _tracked_cameras(monkeypatch, site.model_copy(update={"flight": flight}))
+    assert len(used) == 2 * len(moments) == 24
+    for k, (drone, camera) in enumerate(used):
+        assert np.array_equal(_pose(camera), _pose(moments[k // 2][0][drone]))
+
+
+def test_the_drone_agent_ignores_the_pose_in_its_sensor_frames():
+    # the same detections sent with two different poses: the drone's agent places them
+    # where its telemetry says it is, so its estimates are the same
+    from camera_agent.agent import CameraAgent
+    from protocol import decode_estimates, encode_sensor
+    from sim_bridge.publisher import sensor_message
+    from sim_bridge.world import World
+
+    site = load_site("street-busy")
+    spec = site.drones[0]
+    here = (np.array([30.0, 10.0, 10.0]), 20.0)
+    world = World(site, 0, 5, [spec.id])
+    frames = [world.step({spec.id: spec.model(*here)})[1][spec.id] for _ in range(5)]
+    elsewhere = spec.model(np.array([60.0, 20.0, 12.0]), -70.0)
+
+    class Collect:
+        def __init__(self):
+            self.sent = []
+
+        def put(self, data):
+            self.sent.append(data)
+
+    def estimates(pose_in_message):
+        agent = CameraAgent(site, spec.id, None, own_pose=lambda: here)
+        out = Collect()
+        for f in frames:
+            agent._cycle(encode_sensor(sensor_message(f, pose_in_message)), Collect(), out)
+        return [decode_estimates(data) for data in out.sent]
+
+    honest, off = estimates(None), estimates(elsewhere)
+    assert len(honest) == 5 and sum(len(e.ids) for e in honest) > 0
+    for a, b in zip(honest, off):
+        assert np.array_equal(a.x, b.x) and np.array_equal(a.global_ids, b.global_ids)
+
+
+def test_a_drone_cannot_track_without_its_flight():
+    from camera_agent.agent import CameraAgent
+    from sim_bridge.site import SiteError
+    with pytest.raises(SiteError, match="flight telemetry"):
+        CameraAgent(load_site("street-busy"), "drone1", None)
