@@ -20,7 +20,7 @@ from sim_bridge.autopilot import (TYPE_MASK_POSITION, TYPE_MASK_POSITION_YAW,
                                   AutopilotEndpoint, Fleet, SetpointRefused, custom_mode_of,
                                   mode_from_custom, px4_custom_mode, setpoint_from_local_ned)
 from sim_bridge.site import load_site
-from sim_bridge.vehicle import Mode, Vehicle, site_to_geodetic
+from sim_bridge.vehicle import Mode, Vehicle, site_to_geodetic, site_to_ned, site_yaw_to_ned
 
 m = mavlink2
 ACCEPTED, TEMP_REJECTED, DENIED, UNSUPPORTED, FAILED = (
@@ -254,6 +254,41 @@ def test_endpoint_steps_deterministically(tmp_path):
 
 
 # -- ArduPilot style over TCP -----------------------------------------------------------
+def test_the_telemetry_reports_the_estimate_not_the_truth(tmp_path):
+    # on the ground at home: the truth is (0, 0, 0) in LOCAL_NED; the reports are the
+    # vehicle's estimate, off by its bias and noise, the same for the same seed
+    site = load_site(site_file(tmp_path, health_delay_s=0.0, estimate={
+        "position_bias_m": 0.4, "position_noise_m": 0.05, "yaw_bias_deg": 2.0}))
+
+    def reports(seed):
+        rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        rx.bind(("127.0.0.1", 0))
+        ep = AutopilotEndpoint("d1", Vehicle.from_site(site, "d1", seed), "px4",
+                               rx.getsockname()[1], bind_port=0)
+        try:
+            for k in range(101):  # 0 to 1 s; the last tick sends LOCAL_POSITION_NED
+                ep.tick(100.0 + k * 0.01)
+            parser = mavlink2.MAVLink(None)
+            msgs = []
+            while select.select([rx], [], [], 0.2)[0]:
+                msgs += parser.parse_buffer(rx.recv(65536)) or []
+            est, truth = ep.estimate(), ep.flight_state()
+        finally:
+            ep.close()
+            rx.close()
+        local = [x for x in msgs if x.get_type() == "LOCAL_POSITION_NED"][-1]
+        attitude = [x for x in msgs if x.get_type() == "ATTITUDE"][-1]
+        return local, attitude, est, truth
+
+    local, attitude, est, truth = reports(4)
+    assert (local.x, local.y, local.z) == pytest.approx(site_to_ned(est.position, HOME),
+                                                        abs=1e-5)
+    assert attitude.yaw == pytest.approx(math.radians(site_yaw_to_ned(est.yaw_deg)), abs=1e-6)
+    assert truth.position == (HOME[0], HOME[1], 0.0) and truth.yaw_deg == 0.0
+    assert 0.01 < math.dist((local.x, local.y, local.z), (0, 0, 0)) < 2.0  # 5 sigma
+    assert reports(4)[0].x == local.x and reports(5)[0].x != local.x
+
+
 def test_ardupilot_identity_start_up_and_refusals(bridge):
     fleet, gcs = bridge(health_delay_s=1.0)
     hb = gcs.recv("HEARTBEAT")

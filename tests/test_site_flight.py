@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from sim_bridge.site import FlightModel, GeoOrigin, SiteError, builtin_sites, load_site
+from sim_bridge.site import EstimateModel, FlightModel, GeoOrigin, SiteError, builtin_sites, load_site
 from site_files import assert_site_error, street_variant
 
 
@@ -36,6 +36,13 @@ lon_deg = 8.5456
     assert site.flight.origin == GeoOrigin(lat_deg=47.3977, lon_deg=8.5456, alt_m=200.0)
 
 
+def test_the_estimate_table_overrides_and_keeps_other_defaults(tmp_path):
+    site = load_site(write(tmp_path, "[flight.estimate]\nlag_s = 0.1\nyaw_bias_deg = 0\n"))
+    assert (site.flight.estimate.lag_s, site.flight.estimate.yaw_bias_deg) == (0.1, 0.0)
+    assert site.flight.estimate.position_bias_m == EstimateModel().position_bias_m == 0.3
+    assert site.flight.max_speed_m_s == 5.0
+
+
 def test_a_wider_fence_admits_a_drone_further_out(tmp_path):
     drone = '[[drones]]\nid = "d9"\nstart = [-20.0, 5.0, 10.0]\n'
     with pytest.raises(SiteError):
@@ -52,6 +59,13 @@ def test_a_wider_fence_admits_a_drone_further_out(tmp_path):
     ("[flight]\nmin_altitude_m = 50\n", "flight", "need min_altitude_m < max_altitude_m"),
     ("[flight]\ntakeoff_altitude_m = 1\n", "flight", "need min_altitude_m <= takeoff_altitude_m"),
     ("[flight.origin]\nlat_deg = 100\n", "flight.origin.lat_deg", "less than or equal to 90"),
+    ("[flight.estimate]\nlag_s = -0.1\n", "flight.estimate.lag_s", "greater than or equal to 0"),
+    ("[flight.estimate]\nposition_bias_m = -1\n", "flight.estimate.position_bias_m",
+     "greater than or equal to 0"),
+    ("[flight.estimate]\nyaw_bias_deg = -1\n", "flight.estimate.yaw_bias_deg",
+     "greater than or equal to 0"),
+    ("[flight.estimate]\nbias_time_s = 0\n", "flight.estimate.bias_time_s", "greater than 0"),
+    ("[flight.estimate]\nlag = 0.1\n", "flight.estimate.lag", "Extra inputs are not permitted"),
     ('[[drones]]\nid = "d9"\nstart = [-20.0, 5.0, 10.0]\n', "flight",
      "drone 0 ('d9') start [-20.0, 5.0, 10.0] is outside the geofence"),
 ])
