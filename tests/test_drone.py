@@ -19,7 +19,19 @@ from sim_bridge.autopilot import AutopilotEndpoint
 from sim_bridge.site import load_site
 from sim_bridge.vehicle import Geofence, Vehicle
 
-_STREET = load_site("street-sparse")
+EXACT = {"lag_s": 0, "position_bias_m": 0, "position_noise_m": 0, "yaw_bias_deg": 0,
+         "attitude_noise_deg": 0}
+
+
+def with_exact_estimate(site):
+    """``site`` with autopilots that report their true state (the flight loop's tests:
+    where a drone truly ends up; the estimate's own tests are in test_vehicle.py)."""
+    flight = site.flight.model_copy(update={
+        "estimate": site.flight.estimate.model_copy(update=EXACT)})
+    return site.model_copy(update={"flight": flight})
+
+
+_STREET = with_exact_estimate(load_site("street-sparse"))
 SITE = _STREET.model_copy(update={"flight": _STREET.flight.model_copy(
     update={"health_delay_s": 0.5})})
 
@@ -243,11 +255,113 @@ def test_flying_drones_reach_their_viewpoints_and_join_the_tracking():
     flying = run_scene(site, "collaborative", 0, 160, drones=2, policy="hover")
     assert flying.drones["geofence_breaches"] == 0
     assert flying.drones["mpc_fallbacks"] == 0
+    # there by their own estimate, truly off by its error (the site's default: a bias
+    # of 0.3 m per axis, white noise of 0.05 m, 50 ms of lag)
     assert max(flying.drones["distance_to_viewpoint_m"].values()) < 0.5
-    # The drones' cameras find people the static ones miss, without adding false
-    # positives of their own: the network's ground-plane MOTA improves (the flight-stack
-    # issue's "improve or keep"; the README has the mean over seeds and sequences).
+    assert all(0.05 < e < 2.0 for e in flying.drones["estimate_error_m"].values())
+    # With exact poses (eq. 2's "known" R_j, T_j) the drones' cameras find people the
+    # static ones miss, without adding false positives of their own: the network's
+    # ground-plane MOTA improves (the README has the mean over seeds and sequences,
+    # and what the estimated poses cost).
+    exact = run_scene(with_exact_estimate(site), "collaborative", 0, 160, drones=2,
+                      policy="hover")
     ground = lambda rec: rec.metrics["ground_plane"]  # noqa: E731
-    assert ground(flying)["fn"] < ground(static)["fn"]
-    assert ground(flying)["fp"] <= ground(static)["fp"]
-    assert ground(flying)["mota"] >= ground(static)["mota"]
+    assert ground(exact)["fn"] < ground(static)["fn"]
+    assert ground(exact)["fp"] <= ground(static)["fp"]
+    assert ground(exact)["mota"] >= ground(static)["mota"]
+
+
+# -- the drone's pose is its own estimate ---------------------------------------------------
+
+
+def _tracked_cameras(monkeypatch, site, frames=12):
+    """Run collaborative with both drones: (drone, camera) each drone's tracker observed
+    with, in order, and per frame the fleet's true and estimated cameras then."""
+    import services.pipeline as pipeline
+    from camera_agent.manager import CameraTracker
+    used, fleets = [], []
+
+    class Recording(pipeline.InProcessFleet):
+        def __init__(self, *args):
+            super().__init__(*args)
+            fleets.append(self)
+            self.moments = []
+
+        def cameras(self):
+            true = super().cameras()
+            self.moments.append((true, self.estimated_cameras()))
+            return true
+
+    observe = CameraTracker.observe
+
+    def recording_observe(self, frame, time, camera, *rest):
+        if self.camera_id in ("drone1", "drone2"):
+            used.append((self.camera_id, camera))
+        return observe(self, frame, time, camera, *rest)
+
+    monkeypatch.setattr(pipeline, "InProcessFleet", Recording)
+    monkeypatch.setattr(CameraTracker, "observe", recording_observe)
+    run_scene(site, "collaborative", 3, frames, drones=2, policy="hover")
+    return used, fleets[0].moments
+
+
+def _pose(camera):
+    return np.concatenate([camera.rotation.ravel(), camera.position])
+
+
+def test_a_drones_tracker_places_detections_with_its_estimated_pose(monkeypatch):
+    used, moments = _tracked_cameras(monkeypatch, load_site("street-busy"))
+    assert len(used) == 2 * len(moments) == 24
+    for k, (drone, camera) in enumerate(used):
+        true, estimated = (moment[drone] for moment in moments[k // 2])
+        assert np.array_equal(_pose(camera), _pose(estimated))
+        assert not np.allclose(_pose(camera), _pose(true), atol=1e-3)
+
+
+def test_with_an_exact_estimate_a_drones_tracker_has_the_true_pose(monkeypatch):
+    used, moments = _tracked_cameras(monkeypatch, with_exact_estimate(load_site("street-busy")))
+    assert len(used) == 2 * len(moments) == 24
+    for k, (drone, camera) in enumerate(used):
+        assert np.array_equal(_pose(camera), _pose(moments[k // 2][0][drone]))
+
+
+def test_the_drone_agent_ignores_the_pose_in_its_sensor_frames():
+    # the same detections sent with two different poses: the drone's agent places them
+    # where its telemetry says it is, so its estimates are the same
+    from camera_agent.agent import CameraAgent
+    from protocol import decode_estimates, encode_sensor
+    from sim_bridge.publisher import sensor_message
+    from sim_bridge.world import World
+
+    site = load_site("street-busy")
+    spec = site.drones[0]
+    here = (np.array([30.0, 10.0, 10.0]), 20.0)
+    world = World(site, 0, 5, [spec.id])
+    frames = [world.step({spec.id: spec.model(*here)})[1][spec.id] for _ in range(5)]
+    elsewhere = spec.model(np.array([60.0, 20.0, 12.0]), -70.0)
+
+    class Collect:
+        def __init__(self):
+            self.sent = []
+
+        def put(self, data):
+            self.sent.append(data)
+
+    def estimates(pose_in_message):
+        agent = CameraAgent(site, spec.id, None, own_pose=lambda: here)
+        out = Collect()
+        for f in frames:
+            agent._cycle(encode_sensor(sensor_message(f, pose_in_message)), Collect(), out)
+        return [decode_estimates(data) for data in out.sent]
+
+    honest, off = estimates(None), estimates(elsewhere)
+    assert len(honest) == 5 and sum(len(e.ids) for e in honest) > 0
+    for a, b in zip(honest, off):
+        assert np.array_equal(a.x, b.x) and np.array_equal(a.global_ids, b.global_ids)
+
+
+def test_a_drone_cannot_track_without_its_flight():
+    from camera_agent.agent import CameraAgent
+    from sim_bridge.site import SiteError
+    with pytest.raises(SiteError, match="flight telemetry"):
+        CameraAgent(load_site("street-busy"), "drone1", None)
