@@ -9,8 +9,13 @@ import socket
 
 import pytest
 
-pytest.importorskip("mavsdk.asyncio", reason="needs mavsdk >= 4 (the ctypes binding, "
-                                             "pip install mavsdk)")
+from shared_data import missing
+
+try:
+    import mavsdk.asyncio  # noqa: F401
+except ImportError:
+    # a test dependency (pyproject's [test] extra): under CI its absence fails the run
+    missing("mavsdk >= 4 (the ctypes binding)", "pip install -e '.[test]'")
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.autopilot import Autopilot
 from mavsdk.asyncio.plugins.action import ActionAsync

@@ -24,12 +24,10 @@ from shared_data import data_root
 DATA = data_root()
 MULTIVIEWX = DATA / "multiviewx-sample" if DATA else None
 PETS = DATA / "pets2009-s2l1" if DATA else None
-needs_multiviewx = pytest.mark.skipif(
-    MULTIVIEWX is None or not MULTIVIEWX.is_dir(),
-    reason="the MultiviewX sample (shared/data/multiviewx-sample) is not here")
-needs_pets = pytest.mark.skipif(
-    PETS is None or not (PETS / "View_001.xml").is_file(),
-    reason="the PETS 2009 calibration (shared/data/pets2009-s2l1) is not here")
+needs_multiviewx = pytest.mark.shared_data("multiviewx-sample/calibrations",
+                                           "multiviewx-sample/annotations_positions")
+needs_pets = pytest.mark.shared_data("pets2009-s2l1/View_001.xml",
+                                     "pets2009-s2l1/PETS2009-S2L1.xml")
 
 
 def multiviewx_camera(n: int) -> CalibratedCamera:
@@ -46,7 +44,7 @@ def image_grid(cam: CalibratedCamera, step: int = 60) -> np.ndarray:
 # -- OpenCV / MultiviewX -----------------------------------------------------------------
 @needs_multiviewx
 def test_opencv_projection_matches_cv2_in_front_of_the_camera():
-    cv2 = pytest.importorskip("cv2")
+    import cv2
     rng = np.random.default_rng(0)
     points = rng.uniform([0, 0, 0], [25, 16, 1.8], (2000, 3))
     for n in range(1, 7):

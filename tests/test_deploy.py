@@ -347,7 +347,7 @@ def test_client_config_matches_the_processes():
 
 @pytest.mark.timeout(30)
 def test_zenoh_configs_open_real_sessions():
-    zenoh = pytest.importorskip("zenoh")
+    import zenoh
     endpoint = f"tcp/127.0.0.1:{free_port()}"
 
     # as the brief's plain check and as `ommatidia router --config` builds it
@@ -375,7 +375,7 @@ def test_compose_tls_chain_works_for_real(compose, tmp_path):
     """The compose file's certs command, its router's TLS and access control, and an
     agent's environment: a camera joins; the same camera with another site's
     certificates does not."""
-    zenoh = pytest.importorskip("zenoh")
+    import zenoh
     from services.cli import main
     from services.mesh import MeshError, open_session, resolve_settings
     services = compose["services"]

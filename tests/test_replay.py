@@ -20,9 +20,7 @@ from shared_data import data_root
 
 DATA = data_root()
 SAMPLE = DATA / "multiviewx-sample" if DATA else None
-pytestmark = pytest.mark.skipif(SAMPLE is None or not SAMPLE.is_dir(),
-                                reason="the MultiviewX sample (shared/data/multiviewx-sample) "
-                                       "is not here")
+pytestmark = pytest.mark.shared_data("multiviewx-sample")
 REPO = Path(__file__).resolve().parents[1]
 #: The issue's target for the sample's ground-plane MOTA.
 TARGET_MOTA = 80.0

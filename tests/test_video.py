@@ -22,8 +22,8 @@ MODEL = DATA / "models" / "ssdlite_mobilenet_v2_coco.onnx"
 
 
 def needs(*paths: Path):
-    missing = [str(p) for p in paths if not p.exists()]
-    return pytest.mark.skipif(bool(missing), reason=f"shared data missing: {', '.join(missing)}")
+    """The shared_data mark (conftest.py) for these paths under DATA."""
+    return pytest.mark.shared_data(*(str(p.relative_to(DATA)) for p in paths))
 
 
 @pytest.fixture(autouse=True)
@@ -192,8 +192,6 @@ def test_missing_and_unreadable_sources_are_named(tmp_path):
 # -- detectors and features -------------------------------------------------------------
 @pytest.fixture(scope="module")
 def pets_frames():
-    if not (VIDEO.exists() and PETS_GT.exists()):
-        pytest.skip(f"shared data missing: {VIDEO} or {PETS_GT}")
     truth = read_ground_truth(PETS_GT).targets
     frames = [f for f in FrameSource(VIDEO).frames(limit=201) if f.index % 50 == 0]
     return [(f.image, truth[f.index][1]) for f in frames]
@@ -204,7 +202,7 @@ def _found(boxes: np.ndarray, truth: np.ndarray, iou: float = 0.5) -> float:
     return float((iou_matrix(truth, boxes).max(axis=1, initial=0) >= iou).mean())
 
 
-@needs(MODEL)
+@needs(MODEL, VIDEO, PETS_GT)
 def test_onnx_detector_finds_the_people_of_pets(pets_frames):
     detector = OnnxDetector(MODEL, score_threshold=0.2)
     found, somebody = [], []
@@ -216,14 +214,16 @@ def test_onnx_detector_finds_the_people_of_pets(pets_frames):
     assert np.mean(found) >= 0.6 and np.mean(somebody) >= 0.9
 
 
-@needs(MODEL)
+@needs(MODEL, VIDEO, PETS_GT)
 def test_tiles_find_more_than_the_whole_frame(pets_frames):
     tiled, whole = OnnxDetector(MODEL, tiles=(2, 1)), OnnxDetector(MODEL, tiles=(1, 1))
     found = [(_found(tiled.detect(i)[0], t), _found(whole.detect(i)[0], t)) for i, t in pets_frames]
     assert np.mean([a for a, _ in found]) > np.mean([b for _, b in found])
 
 
-@pytest.mark.skipif(not hasattr(cv2, "HOGDescriptor"), reason="this OpenCV has no HOG")
+@pytest.mark.skipif(not hasattr(cv2, "HOGDescriptor"),
+                    reason=f"OpenCV {cv2.__version__} has no HOGDescriptor (OpenCV 5 dropped "
+                           "it): a fact of the platform, checked by test_no_hog_is_a_clear_error")
 def test_hog_detector_boxes_are_inside_its_windows():
     image = np.zeros((256, 128, 3), dtype=np.uint8)
     cv2.rectangle(image, (44, 40), (84, 220), (200, 200, 200), -1)  # a pale upright blob
@@ -232,7 +232,9 @@ def test_hog_detector_boxes_are_inside_its_windows():
     assert ((boxes[:, 2] - boxes[:, 0]) / (boxes[:, 3] - boxes[:, 1]) < 0.5).all()
 
 
-@pytest.mark.skipif(hasattr(cv2, "HOGDescriptor"), reason="this OpenCV has HOG")
+@pytest.mark.skipif(hasattr(cv2, "HOGDescriptor"),
+                    reason=f"OpenCV {cv2.__version__} has HOG: the error for an OpenCV "
+                           "without it cannot show here")
 def test_no_hog_is_a_clear_error():
     with pytest.raises(VideoError, match="no HOG people detector"):
         HogDetector()
