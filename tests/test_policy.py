@@ -212,10 +212,13 @@ def test_load_policy_round_trip(tmp_path, policy):
     assert recommend_viewpoint(loaded, obs, np.zeros(3)).shape == (3,)
 
 
-def test_inference_time():
-    ms = policy_inference_ms(persons=15, drones=2, repeats=100)
-    print(f"\none decision (encode + numpy actor + viewpoint), 15 persons + 1 other drone, "
-          f"1 thread: {ms:.3f} ms")
-    assert policy_inference_ms(persons=3, drones=1, repeats=3, backend="torch") < 20.0
-    # Loose: the test machine is shared; the aim (< 1 ms) is reported, not asserted.
-    assert ms < 20.0
+def test_inference_timer_times_both_backends_and_names_a_bad_one():
+    # The figure itself (aim: < 1 ms) is `ommatidia bench --policy`'s to print: a test
+    # on a shared machine cannot assert a wall time.
+    threads = torch.get_num_threads()
+    for backend in ("numpy", "torch"):
+        ms = policy_inference_ms(persons=3, drones=1, repeats=3, backend=backend)
+        assert math.isfinite(ms) and ms > 0
+    assert torch.get_num_threads() == threads  # its one thread is given back
+    with pytest.raises(ValueError, match="backend must be numpy or torch, got 'jax'"):
+        policy_inference_ms(repeats=1, backend="jax")
