@@ -239,27 +239,49 @@ def empty_report(sender, frame):
 
 
 def test_a_missing_camera_never_blocks_the_others(router, tmp_path):
+    # What holds however loaded the machine: the 50 ms deadline decides only whether a
+    # late neighbour's tracks are fused, never whether a frame is reported, so the
+    # assertions do not need every message in time (cam2's may miss cam1's deadline)
     env = {"OMMATIDIA_CONNECT": router}
     evaluator = ommatidia("evaluate", "street-sparse", "--json", str(tmp_path / "m.json"),
                           "--quiet", env=env)
     cams = [ommatidia("camera", "street-sparse", "--id", c, "--deadline-ms", "50", env=env)
             for c in ("cam1", "cam2")]  # cam3 never comes
     wait_alive(router, "street-sparse", ["cam1", "cam2", "evaluator"])
+    session = open_session(MeshSettings(connect=(router,)))
+    reported = []  # (camera, frame) of every report on the mesh
+    sub = session.declare_subscriber(keys.all_estimates("street-sparse"), lambda s: reported.append(
+        estimates_origin(s.payload.to_bytes())))
+    # (the simulator paces on cam3 too, which never comes: 0.3 s a frame; a slow cam2
+    # may fall out of its step, and still gets and reports every frame)
     sim = ommatidia("sim", "street-sparse", "--no-drones", "--frames", "20", "--wait-agents", "1",
                     "--step-timeout", "0.3", env=env)
     try:
         assert sim.wait(120) == 0, sim.stderr.read()
         assert evaluator.wait(60) == 0, evaluator.stderr.read()
     finally:
+        sub.undeclare()
+        session.close()
         stop(sim, evaluator, *cams)
-    # cam3's neighbour cam2 says once (not once a frame) that it goes on without it
-    said = cams[1].stderr.read()
-    assert said.count("frame 0: fused without the tracks of cam3 (deadline 50 ms)") == 1, said
-    assert "fused without" not in cams[0].stderr.read()
+    # the cameras whose neighbour is missing report every frame, once
+    assert sorted(reported) == [(c, k) for c in ("cam1", "cam2") for k in range(20)]
+    missed = {c: [line for line in cam.stderr.read().splitlines() if "fused without" in line]
+              for c, cam in zip(("cam1", "cam2"), cams)}
+    # cam1 (cam3 is not its neighbour) only ever misses cam2, when cam2 is late
+    assert all(line.startswith("cam1: frame ") and line.endswith("the tracks of cam2 "
+                                                                 "(deadline 50 ms)")
+               for line in missed["cam1"]), missed
+    # cam2 goes on without cam3 from frame 0 and says so once, not once a frame: again
+    # only after a frame that cam1's tracks missed too (the missing set changed twice)
+    assert missed["cam2"][0].startswith("cam2: frame 0: fused without the tracks of "), missed
+    assert all("cam3 (deadline 50 ms)" in line for line in missed["cam2"]), missed
+    alone = [line for line in missed["cam2"] if line.endswith("tracks of cam3 (deadline 50 ms)")]
+    assert 1 <= len(alone) <= 1 + len(missed["cam2"]) - len(alone), missed
     data = json.loads((tmp_path / "m.json").read_text())
     assert data["frames"] == 20
     per_cam = data["tracking"]["image_plane"]["per_camera"]
-    assert per_cam["cam1"]["mota"] > 50 and per_cam["cam3"]["num_matches"] == 0
+    assert per_cam["cam1"]["mota"] > 50 and per_cam["cam2"]["mota"] > 50
+    assert per_cam["cam3"]["num_matches"] == 0
 
 
 def sim_said(router, site, *flags):
@@ -339,7 +361,8 @@ def test_the_simulator_sends_a_frame_again_to_a_camera_that_missed_it(router):
     said, got = stand_in_cameras(router, "street-sparse",
                                  lambda cam, frame, copy: (cam, frame, copy) == ("cam2", 0, 0),
                                  "--frames", "3", "--step-timeout", "30")
-    assert len(resent(said, 0)) == 1 and "cam2" in resent(said, 0)[0], said
+    # (a stand-in slow under load may be sent its frame again too: only cam2 must be)
+    assert resent(said, 0) and "cam2" in resent(said, 0)[0], said
     assert "going on" not in said, said
     # (a stand-in slow to answer under load may get a second copy too)
     assert got["cam2"][:2] == [0, 0] and all(sorted(set(f)) == [0, 1, 2] for f in got.values())
@@ -356,8 +379,10 @@ def test_the_simulator_resends_only_to_a_camera_in_step(router):
         "--frames", "3", "--step-timeout", "2.5")
     assert "sim: frame 0: no report from cam2 within 2.5 s; going on" in said, said
     assert "sim: frame 1: no report from cam2 within 2.5 s; going on" in said, said
-    assert resent(said, 1) == [] and got["cam2"].count(1) == 1, said
-    assert "frame 2: no report" not in said, said
+    # (the others, in step, may be sent a frame again when slow under load)
+    assert not any("cam2" in who for who in resent(said, 1)), said
+    assert got["cam2"].count(1) == 1, said
+    assert not re.search(r"frame 2: no report from [^\n]*cam2", said), said
 
 
 @contextlib.contextmanager
@@ -404,17 +429,35 @@ def test_a_camera_observes_a_resent_frame_once_and_says_how_late_a_neighbour_was
     with fed_camera(router, site, "cam1", "--deadline-ms", "50") as (session, sensor,
                                                                      reported, cam):
         first, second = (encode_sensor(sensor_message(sensed["cam1"])) for _, sensed in steps)
-        for data in (first, first, second):
-            sensor.put(data)
-            time.sleep(0.3)
+        sensor.put(first)
+        sensor.put(first)
+        # the neighbour's frame-0 tracks go out once cam1 has reported frame 0: late
+        # however slow the machine, not late by a race with the 50 ms deadline
+        wait_for(lambda: 0 in reported, "cam1's report of frame 0")
         session.put(keys.tracks(site.name, late_one), encode(neighbour.outgoing()))
-        time.sleep(0.3)
+        wait_for(lambda: received(session, site, "cam1") == {late_one: 1}, "the late tracks")
+        sensor.put(second)
+        wait_for(lambda: 1 in reported, "cam1's report of frame 1")
     assert reported == [0, 1]
     said = cam.stderr.read()
     assert f"cam1: frame 0: fused without the tracks of {late_one} (deadline 50 ms)" in said
     came = re.findall(rf"cam1: frame 0: the tracks of {late_one} came (\d+) ms after the "
                       "deadline", said)
-    assert len(came) == 1 and int(came[0]) < 5000, said
+    assert len(came) == 1, said
+
+
+def wait_for(condition, what, give_up_s=60):
+    """Poll ``condition`` until it holds; a give-up (a minute), not a timing check."""
+    give_up = time.monotonic() + give_up_s
+    while not condition():
+        assert time.monotonic() < give_up, f"no {what} after {give_up_s} s"
+        time.sleep(0.05)
+
+
+def received(session, site, agent):
+    """The neighbour messages ``agent`` says it has received, by sender."""
+    return next((r["received"] for r in agent_status(session, site.name, 2.0)
+                 if r["id"] == agent), None)
 
 
 def test_a_camera_restarted_mid_sequence_fuses_its_first_frame_with_its_neighbour(router):

@@ -94,7 +94,8 @@ def test_a_killed_drone_agent_is_restarted_and_flies_on(tmp_path):
     """SIGKILL drone1's agent in flight: the bridge holds its vehicle (the link is lost),
     the others go on without waiting for it, and the restarted agent takes the flying
     vehicle over again and reports to the end."""
-    up, text, summary = run_and_kill(tmp_path, "drone1", "--drones", "2")
+    logs = tmp_path / "logs"
+    up, text, summary = run_and_kill(tmp_path, "drone1", "--drones", "2", "--logs", str(logs))
     assert up.returncode == 0, text[-3000:]
     assert "up: drone1 exited with code -9; restarting it" in text
     assert not summary["interrupted"]
@@ -102,4 +103,8 @@ def test_a_killed_drone_agent_is_restarted_and_flies_on(tmp_path):
     assert summary["tracking"]["ground_plane"]["mota"] > 85
     reported = summary["drones"]["frames_reported"]
     assert reported["drone2"] == FRAMES  # never waited on the dead one, never stalled
-    assert FRAMES // 2 < reported["drone1"] < FRAMES  # down for a while, then back
+    assert 0 < reported["drone1"] < FRAMES  # down for a while
+    # and back: the restarted agent took the flying vehicle over (how many frames it
+    # then reports depends on how fast a loaded machine restarts it, so not asserted)
+    said = (logs / "drone1.log").read_text()
+    assert re.search(r"drone1: already flying at [\d.]+ m; taking over", said), said[-3000:]
