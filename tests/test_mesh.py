@@ -430,10 +430,11 @@ def test_a_camera_observes_a_resent_frame_once_and_says_how_late_a_neighbour_was
                                                                      reported, cam):
         first, second = (encode_sensor(sensor_message(sensed["cam1"])) for _, sensed in steps)
         sensor.put(first)
-        sensor.put(first)
         # the neighbour's frame-0 tracks go out once cam1 has reported frame 0: late
-        # however slow the machine, not late by a race with the 50 ms deadline
+        # however slow the machine, not late by a race with the 50 ms deadline; so does
+        # the resend of frame 0, to an agent that had it after all
         wait_for(lambda: 0 in reported, "cam1's report of frame 0")
+        sensor.put(first)
         session.put(keys.tracks(site.name, late_one), encode(neighbour.outgoing()))
         wait_for(lambda: received(session, site, "cam1") == {late_one: 1}, "the late tracks")
         sensor.put(second)
