@@ -107,7 +107,7 @@ class CameraAgent:
                                          life_origin=int(time.time() * VIDEO_LIFE_TICKS_HZ))
         else:
             self.tracker = CameraTracker(camera_id, site.tracker_config(),
-                                         site.tracker_noise(), site.sensor.appearance_dim)
+                                         site.tracker_noise(camera_id), site.sensor.appearance_dim)
         self._frames: queue.Queue[bytes] = queue.Queue()
         self._inbox: dict[int, dict[str, object]] = defaultdict(dict)
         self._latest: dict[str, tuple[float, object]] = {}

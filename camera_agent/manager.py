@@ -26,7 +26,7 @@ from __future__ import annotations
 import time as _time
 from collections import defaultdict
 from dataclasses import dataclass, field
-from typing import Iterable
+from typing import Iterable, Mapping
 
 import numpy as np
 
@@ -420,24 +420,28 @@ class CentralTracker:
 
     def __init__(self, config: TrackerConfig = TrackerConfig(),
                  noise: SensorNoise = SensorNoise(), feature_dim: int = 512,
-                 owner: str = "central"):
+                 owner: str = "central", camera_noise: Mapping[str, SensorNoise] | None = None):
+        """``camera_noise``: a camera's own noise where it is not ``noise`` (a drone's,
+        with its pose uncertainty), by camera id."""
         self.noise = noise
+        self.camera_noise = dict(camera_noise or {})
         self.tracks = TrackSet(owner, config, feature_dim)
         self.timings = Timings()
 
     def step(self, frame: int, time: float,
-             observations: Iterable[tuple[PinholeCamera | CalibratedCamera, np.ndarray,
-                                          np.ndarray | None, np.ndarray]]
+             observations: Mapping[str, tuple[PinholeCamera | CalibratedCamera, np.ndarray,
+                                              np.ndarray | None, np.ndarray]]
              ) -> None:
-        """One frame: ``observations`` are (camera, boxes, depth, features) per camera;
+        """One frame: ``observations`` are camera id -> (camera, boxes, depth, features);
         depth None for a calibrated camera without one (ground plane)."""
         timer = self.timings.start()
         t = self.tracks
         t.predict(frame, time)
         timer.lap("filter", len(t))
         contributions = Contributions.empty()
-        for camera, boxes, depth, features in observations:
-            meas = frame_measurements(camera, boxes, depth, features, self.noise)
+        for camera_id, (camera, boxes, depth, features) in observations.items():
+            noise = self.camera_noise.get(camera_id, self.noise)
+            meas = frame_measurements(camera, boxes, depth, features, noise)
             own, _, unmatched = t.associate(meas)
             contributions = contributions.concat(own)
             t.birth_from(meas, unmatched)

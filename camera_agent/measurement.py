@@ -5,7 +5,9 @@ We derive it from the noise figures the camera assumes for its sensor instead
 (:class:`SensorNoise`: pixel noise of the box corners and the depth noise), linearising
 eq. (1)-(2), so that far people get a larger, ray-elongated R: the filter then trusts a
 near camera more than a far one, which is what the information-form fusion of eq. (4)
-needs to weigh cameras correctly.
+needs to weigh cameras correctly.  A drone's camera adds the uncertainty of its own
+pose (:func:`pose_uncertainty_covariance`): eq. (2) takes R_j, T_j as known, which a
+drone knows only to its autopilot's accuracy.
 """
 
 from __future__ import annotations
@@ -49,11 +51,17 @@ class SensorNoise:
     camera has only a datasheet's or a calibration's figures.  The defaults are our
     assumption for a typical CNN person detector (corners to 5 % of the box height) and
     a stereo or time-of-flight depth sensor (2 % of the range plus 5 cm).
+
+    The pose figures are this camera's own pose uncertainty: zero for a calibrated static
+    camera, the autopilot's assumed accuracy for a drone's (:meth:`Site.tracker_noise
+    <sim_bridge.site.Site.tracker_noise>` gives each camera its own).
     """
 
     box_noise_frac: float = 0.05   # std of each box corner, fraction of box height
     depth_noise_rel: float = 0.02  # depth std = rel * range + abs
     depth_noise_abs: float = 0.05
+    pose_position_std_m: float = 0.0  # std of the camera's position, per world axis
+    pose_yaw_std_deg: float = 0.0     # std of the camera's heading
 
 
 @dataclass(frozen=True)
@@ -163,13 +171,44 @@ def frame_measurements(camera: PinholeCamera | CalibratedCamera, boxes: np.ndarr
                        depth: np.ndarray | None, features: np.ndarray,
                        noise: SensorNoise) -> Measurements:
     """A camera frame's measurements: eq. (1)-(2) with the sensor's depth where it has
-    one, the calibrated ground plane where it has none (``depth`` None)."""
+    one, the calibrated ground plane where it has none (``depth`` None); R includes the
+    camera's own pose uncertainty (:func:`pose_uncertainty_covariance`)."""
     if depth is not None:
-        return cylinder_measurements(camera, boxes, depth, features, noise)
-    if not isinstance(camera, CalibratedCamera):
+        meas = cylinder_measurements(camera, boxes, depth, features, noise)
+    elif isinstance(camera, CalibratedCamera):
+        meas = ground_plane_measurements(camera, boxes, features, noise)
+    else:
         raise TypeError(f"detections without depth need a CalibratedCamera to put them on "
                         f"the ground, got {type(camera).__name__}")
-    return ground_plane_measurements(camera, boxes, features, noise)
+    meas.R[:, :3, :3] += pose_uncertainty_covariance(
+        meas.z[:, :2] - camera.position[:2], noise.pose_position_std_m,
+        np.radians(noise.pose_yaw_std_deg))
+    return meas
+
+
+def pose_uncertainty_covariance(offsets_xy: np.ndarray, position_std_m: float,
+                                yaw_std_rad: float) -> np.ndarray:
+    """(n, 3, 3) covariance that a camera's own pose error adds to the position (x, y, z)
+    of each measurement, at ground offsets ``offsets_xy`` (n, 2) = p - c from the camera.
+
+    Eq. (2) places a detection with the camera's R_j, T_j, which sec. 4.1 takes as known:
+    true of a calibrated static camera, not of a drone, which knows its pose only to its
+    autopilot's accuracy.  Its error moves every point the camera places, the more the
+    farther, and without this term the information-form fusion (eq. 4) trusts a near
+    drone's pixel-precise but pose-biased measurements above everyone's.  First order:
+    a position error (std ``position_std_m`` per axis) shifts the point by itself,
+    sigma_p^2 I; a heading error (std ``yaw_std_rad``) rotates it about the camera's
+    vertical axis, d(p)/d(psi) = d_perp = (-d_y, d_x), adding sigma_psi^2 d_perp d_perp^T
+    on the ground axes.  Roll and pitch are left out: an autopilot's attitude estimate
+    is a few tenths of a degree, its heading several times worse (the compass), and its
+    position error dominates both at a drone's ranges.
+    """
+    offsets_xy = np.asarray(offsets_xy, dtype=float).reshape(-1, 2)
+    perp = np.column_stack([-offsets_xy[:, 1], offsets_xy[:, 0]])
+    cov = np.zeros((len(offsets_xy), 3, 3))
+    cov[:, :2, :2] = yaw_std_rad ** 2 * perp[:, :, None] * perp[:, None, :]
+    cov += position_std_m ** 2 * np.eye(3)
+    return cov
 
 
 def _wide_enough(boxes: np.ndarray) -> np.ndarray:

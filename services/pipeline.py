@@ -97,13 +97,13 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
                                          weights)
     n_frames = world.frames
     sensor = site.sensor
-    noise = site.tracker_noise()
     cam_ids = list(world.cameras) + drone_ids
     dim = sensor.appearance_dim
     if mode == "centralized":
-        central = CentralTracker(config, noise, dim)
+        central = CentralTracker(config, site.tracker_noise(), dim,
+                                 camera_noise={d: site.tracker_noise(d) for d in drone_ids})
     else:
-        trackers = {c: CameraTracker(c, config, noise, dim) for c in cam_ids}
+        trackers = {c: CameraTracker(c, config, site.tracker_noise(c), dim) for c in cam_ids}
     # Image-plane scores are the static cameras' (comparable with and without drones);
     # the drones' trackers count in the network's ground-plane tracks.
     evaluator = Evaluator(site, list(world.cameras))
@@ -127,7 +127,7 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
                             for c, s in sensed.items()}
             t1 = time.perf_counter()
             if mode == "centralized":
-                central.step(truth.frame, truth.time, list(observations.values()))
+                central.step(truth.frame, truth.time, observations)
                 shared = central.estimates()
                 estimates = {c: shared for c in cam_ids}
                 reporters = {"central": shared}

@@ -431,7 +431,7 @@ def replay(dataset: Dataset, grid: Grid, seed: int = 0,
         for v, (c, cam) in enumerate(cameras.items()):
             observations[c] = _detections(sensors[c], cam, frame, v, detector == "sensor")
         frame_bytes, frame_trackers = distributed_step(trackers, graph, k, t, observations)
-        central.step(k, t, observations.values())
+        central.step(k, t, observations)
         sent_bytes, sent_trackers = sent_bytes + frame_bytes, sent_trackers + frame_trackers
         estimates = {c: tr.estimates() for c, tr in trackers.items()}
         ground.add(frame.ids, frame.positions, estimates, on_grid)

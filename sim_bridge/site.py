@@ -213,6 +213,9 @@ class SensorModel(_Strict):
 
 
 _ASSUMED = SensorNoise()
+#: What a drone's tracker assumes of its autopilot's pose estimate (see MeasurementNoise).
+DRONE_POSITION_STD_M = 0.5
+DRONE_YAW_STD_DEG = 2.0
 
 
 class MeasurementNoise(_Strict):
@@ -225,8 +228,19 @@ class MeasurementNoise(_Strict):
     whose ``[sensor]`` differs tracks with these figures unchanged.  The defaults are
     :class:`~camera_agent.measurement.SensorNoise`'s, a typical person detector and depth
     sensor's; a site's ``[measurement_noise]`` table may override any of them.  Positive,
-    all of them: no detector or depth sensor is exact, and an assumed box noise of zero
-    would make R singular.
+    the sensor's figures: no detector or depth sensor is exact, and an assumed box noise
+    of zero would make R singular.
+
+    ``drone_position_std_m`` and ``drone_yaw_std_deg``: how well a drone's camera assumes
+    its autopilot knows the drone's pose (every drone's; static cameras are calibrated,
+    their pose uncertainty zero), added to its R
+    (:func:`~camera_agent.measurement.pose_uncertainty_covariance`).  The defaults, 0.5 m
+    per axis and 2 deg, are what an ArduPilot/PX4-class EKF fusing a consumer GNSS fix
+    (SBAS) and a calibrated compass typically reports as its horizontal position and
+    heading accuracy: the receiver's absolute error over a run is a metre or two, but a
+    site surveyed with GNSS shares its slowly varying part, and a compass is seldom better
+    than a couple of degrees near motors and metal.  Zero: a drone with a survey-grade
+    (RTK, visual) pose.
     """
 
     box_noise_frac: PositiveFloat = Field(
@@ -238,6 +252,11 @@ class MeasurementNoise(_Strict):
     depth_noise_abs: PositiveFloat = Field(
         _ASSUMED.depth_noise_abs, description="assumed depth noise std at zero range, m "
                                               "(std = rel*range + abs)")
+    drone_position_std_m: NonNegativeFloat = Field(
+        DRONE_POSITION_STD_M, description="assumed std of a drone's own position estimate, "
+                                          "m per axis (its measurements' R grows by it)")
+    drone_yaw_std_deg: NonNegativeFloat = Field(
+        DRONE_YAW_STD_DEG, description="assumed std of a drone's own heading estimate, deg")
 
 
 class MeshSpec(_Strict):
@@ -571,10 +590,18 @@ class Site(_Strict):
                                  f"got {value}")
         return values
 
-    def tracker_noise(self) -> SensorNoise:
-        """What the camera agents assume of their sensor's noise (for their measurement
-        R): the [measurement_noise] table, whatever the simulated [sensor] does."""
-        return SensorNoise(**self.measurement_noise.model_dump())
+    def tracker_noise(self, camera_id: str | None = None) -> SensorNoise:
+        """What camera ``camera_id``'s agent assumes of its sensor's noise (for its
+        measurement R): the [measurement_noise] table, whatever the simulated [sensor]
+        does; a drone's adds the table's pose uncertainty, a static camera's (or None)
+        has none (it is calibrated)."""
+        assumed = self.measurement_noise
+        is_drone = camera_id is not None and any(d.id == camera_id for d in self.drones)
+        return SensorNoise(
+            box_noise_frac=assumed.box_noise_frac, depth_noise_rel=assumed.depth_noise_rel,
+            depth_noise_abs=assumed.depth_noise_abs,
+            pose_position_std_m=assumed.drone_position_std_m if is_drone else 0.0,
+            pose_yaw_std_deg=assumed.drone_yaw_std_deg if is_drone else 0.0)
 
     def classifier_params(self) -> ClassifierParams:
         """The simulated classifier's constants: the [classifier] table and the number

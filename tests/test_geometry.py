@@ -6,7 +6,8 @@ import pytest
 from camera_agent.geometry import PinholeCamera, rotation_from_yaw_pitch
 from camera_agent.manager import CameraTracker
 from camera_agent.measurement import (SensorNoise, boxes_isolated, boxes_unoccluded,
-                                      cylinder_measurements)
+                                      cylinder_measurements, frame_measurements,
+                                      pose_uncertainty_covariance)
 from camera_agent.tracks import TrackerConfig
 
 
@@ -80,6 +81,35 @@ def test_measurement_covariance_grows_with_range():
     assert meas.R[1, 0, 0] > 5 * meas.R[0, 0, 0]
     assert meas.R[1, 1, 1] == pytest.approx(meas.R[0, 1, 1])
     assert meas.R[1, 0, 0] > 10 * meas.R[1, 1, 1]
+
+
+def test_pose_uncertainty_covariance_hand_worked():
+    # a heading error psi turns a point straight ahead at range r by r psi sideways; a
+    # point to the left (+y) moves along -x; a position error moves every point by itself
+    r, yaw_std = 20.0, np.radians(2.0)
+    ahead, left = pose_uncertainty_covariance(np.array([[r, 0.0], [0.0, r]]), 0.0, yaw_std)
+    np.testing.assert_allclose(ahead, np.diag([0.0, r ** 2 * yaw_std ** 2, 0.0]))
+    np.testing.assert_allclose(left, np.diag([r ** 2 * yaw_std ** 2, 0.0, 0.0]))
+    diagonal = pose_uncertainty_covariance(np.array([[3.0, 4.0]]), 0.5, 0.1)[0]
+    # d_perp = (-4, 3): covariance 0.01 * [[16, -12], [-12, 9]] + 0.25 I on x, y, z
+    np.testing.assert_allclose(diagonal, [[0.41, -0.12, 0.0], [-0.12, 0.34, 0.0],
+                                          [0.0, 0.0, 0.25]])
+
+
+def test_a_drones_pose_uncertainty_widens_its_r_and_a_calibrated_cameras_is_todays():
+    cam = level_camera(position=(0.0, 0.0, 4.0))
+    base = np.array([[15.0, 0.0, 0.0]])
+    boxes, depth = cam.cylinder_boxes(base, np.full(1, 0.6), np.full(1, 1.8))
+    today = cylinder_measurements(cam, boxes, depth, np.zeros((1, 4)), SensorNoise())
+    calibrated = frame_measurements(cam, boxes, depth, np.zeros((1, 4)), SensorNoise())
+    np.testing.assert_array_equal(calibrated.R, today.R)
+    drone = frame_measurements(cam, boxes, depth, np.zeros((1, 4)),
+                               SensorNoise(pose_position_std_m=0.5, pose_yaw_std_deg=2.0))
+    added = drone.R - today.R
+    lateral = 0.5 ** 2 + 15.0 ** 2 * np.radians(2.0) ** 2  # straight ahead: +y is lateral
+    np.testing.assert_allclose(added[0, :3, :3], np.diag([0.25, lateral, 0.25]), atol=1e-9)
+    np.testing.assert_array_equal(added[0, 3:], 0.0)  # width, height: the pose moves no box
+    np.testing.assert_array_equal(drone.z, today.z)
 
 
 def test_a_box_clipped_to_a_sliver_is_dropped_not_fatal():

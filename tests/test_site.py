@@ -1,6 +1,7 @@
 """Site files: built-ins load, inheritance merges, and every user error is reported as
 ``file: key.path: reason``."""
 
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -86,6 +87,22 @@ def test_the_trackers_noise_is_their_own_not_the_worlds(tmp_path):
                               '[measurement_noise]\nbox_noise_frac = 0.08\n'))
     assert assumed.tracker_noise() == SensorNoise(box_noise_frac=0.08)
     assert assumed.sensor == SensorModel()
+
+
+def test_only_a_drones_tracker_assumes_pose_uncertainty(tmp_path):
+    busy = load_site("street-busy")
+    drone, camera = busy.drones[0].id, busy.cameras[0].id
+    assert busy.tracker_noise(camera) == busy.tracker_noise() == SensorNoise()
+    assumed = busy.tracker_noise(drone)
+    assert (assumed.pose_position_std_m, assumed.pose_yaw_std_deg) == (0.5, 2.0)
+    assert replace(assumed, pose_position_std_m=0.0, pose_yaw_std_deg=0.0) == SensorNoise()
+    rtk = load_site(write(tmp_path, "rtk.toml", 'base = "street-busy"\n[measurement_noise]\n'
+                          'drone_position_std_m = 0.02\ndrone_yaw_std_deg = 0.5\n'))
+    assert rtk.tracker_noise(drone) == SensorNoise(pose_position_std_m=0.02,
+                                                   pose_yaw_std_deg=0.5)
+    with pytest.raises(SiteError, match="drone_yaw_std_deg"):
+        load_site(write(tmp_path, "bad.toml", 'base = "street-busy"\n[measurement_noise]\n'
+                        'drone_yaw_std_deg = -1\n'))
 
 
 def test_relative_base_and_trajectory_file(tmp_path):
