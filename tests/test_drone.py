@@ -25,10 +25,13 @@ EXACT = {"lag_s": 0, "position_bias_m": 0, "position_noise_m": 0, "yaw_bias_deg"
 
 def with_exact_estimate(site):
     """``site`` with autopilots that report their true state (the flight loop's tests:
-    where a drone truly ends up; the estimate's own tests are in test_vehicle.py)."""
+    where a drone truly ends up; the estimate's own tests are in test_vehicle.py), and
+    drones' trackers that know it is exact (an RTK-grade pose: no pose uncertainty)."""
     flight = site.flight.model_copy(update={
         "estimate": site.flight.estimate.model_copy(update=EXACT)})
-    return site.model_copy(update={"flight": flight})
+    assumed = site.measurement_noise.model_copy(update={"drone_position_std_m": 0.0,
+                                                        "drone_yaw_std_deg": 0.0})
+    return site.model_copy(update={"flight": flight, "measurement_noise": assumed})
 
 
 _STREET = with_exact_estimate(load_site("street-sparse"))
@@ -365,3 +368,29 @@ def test_a_drone_cannot_track_without_its_flight():
     from sim_bridge.site import SiteError
     with pytest.raises(SiteError, match="flight telemetry"):
         CameraAgent(load_site("street-busy"), "drone1", None)
+
+
+def test_in_process_and_mesh_drones_assume_the_same_pose_uncertainty(monkeypatch):
+    # each tracker's R assumes what its own camera is: a drone unsure of its pose by
+    # the site's [measurement_noise] figures, a static camera calibrated; the mesh
+    # drone agent's tracker assumes what the in-process one does
+    from camera_agent.agent import CameraAgent
+    from camera_agent.manager import CameraTracker
+    site = load_site("street-busy")
+    assumed = {}
+    observe = CameraTracker.observe
+
+    def recording_observe(self, *args):
+        assumed[self.camera_id] = self.noise
+        return observe(self, *args)
+
+    monkeypatch.setattr(CameraTracker, "observe", recording_observe)
+    run_scene(site, "collaborative", 0, 2, drones=2, policy="hover")
+    drones, cameras = ["drone1", "drone2"], [c.id for c in site.cameras]
+    assert sorted(assumed) == sorted(cameras + drones)
+    for c in cameras:
+        assert assumed[c].pose_position_std_m == assumed[c].pose_yaw_std_deg == 0.0
+    for d in drones:
+        assert assumed[d].pose_position_std_m > 0 and assumed[d].pose_yaw_std_deg > 0
+        agent = CameraAgent(site, d, None, own_pose=lambda: (np.zeros(3), 0.0))
+        assert agent.tracker.noise == assumed[d] == site.tracker_noise(d)

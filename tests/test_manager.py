@@ -6,6 +6,7 @@ import pytest
 
 from camera_agent.geometry import PinholeCamera
 from camera_agent.manager import CameraTracker, CentralTracker
+from camera_agent.measurement import SensorNoise
 from camera_agent.tracks import TrackerConfig
 from protocol import decode, encode
 
@@ -377,12 +378,29 @@ def test_centralized_filter_tracks_from_several_cameras_at_once():
     central = CentralTracker(feature_dim=D)
     for k in range(10):
         xy = np.stack([walk([20, -2], [0.4, 0], k), walk([22, 3], [-0.4, 0.2], k)])
-        central.step(k, k * DT, [(c, *detections(c, ([1, 2], xy))) for c in cams])
+        central.step(k, k * DT, {f"cam{i}": (c, *detections(c, ([1, 2], xy)))
+                                 for i, c in enumerate(cams)})
     est = central.estimates()
     assert len(est.ids) == 2
     truth = np.stack([walk([20, -2], [0.4, 0], 9), walk([22, 3], [-0.4, 0.2], 9)])
     order = np.argsort(est.x[:, 1])
     np.testing.assert_allclose(est.x[order, :2], truth, atol=0.05)
+
+
+def test_centralized_filter_weighs_each_camera_with_its_own_noise():
+    # the same frames, once with the second camera a drone unsure of its pose: the
+    # filter's position covariance is then larger (it trusts that camera less)
+    cams = {"cam": camera(0, 0, 0), "drone": camera(40, 0, 180)}
+    unsure = SensorNoise(pose_position_std_m=0.5, pose_yaw_std_deg=2.0)
+    spread = []
+    for camera_noise in ({}, {"drone": unsure}):
+        central = CentralTracker(feature_dim=D, camera_noise=camera_noise)
+        for k in range(5):
+            xy = walk([20, -2], [0.4, 0], k)[None]
+            central.step(k, k * DT, {c: (cam, *detections(cam, ([1], xy)))
+                                     for c, cam in cams.items()})
+        spread.append(np.trace(central.estimates().P[0, :2, :2]))
+    assert spread[1] > 1.5 * spread[0]
 
 
 @pytest.mark.parametrize("n", [0, 1])
