@@ -23,12 +23,16 @@ from mavsdk.asyncio.plugins.offboard import OffboardAsync, PositionNedYaw
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
 
 from sim_bridge.autopilot import Fleet
-from sim_bridge.site import FlightModel, load_site
+from sim_bridge.site import EstimateModel, FlightModel, load_site
 from sim_bridge.vehicle import site_to_geodetic
 
-# An agile drone and a short start-up keep these real-time flights to a few seconds.
+# An agile drone and a short start-up keep these real-time flights to a few seconds; the
+# conventions (frames, units, modes) are checked on an exact estimate, so a position the
+# client reads is where the vehicle is (test_autopilot.py checks the estimate's error).
 FLIGHT = FlightModel(health_delay_s=0.5, max_accel_m_s2=8.0, velocity_time_constant_s=0.15,
-                     position_gain=3.0, land_speed_m_s=3.0)
+                     position_gain=3.0, land_speed_m_s=3.0,
+                     estimate=EstimateModel(lag_s=0, position_bias_m=0, position_noise_m=0,
+                                            yaw_bias_deg=0, attitude_noise_deg=0))
 STEP_TIMEOUT_S = 10.0
 
 

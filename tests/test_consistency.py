@@ -130,7 +130,7 @@ def test_velocity_nees_on_a_simulated_street():
 
     site = load_site("street-busy")
     world = World(site, seed=0, frames=200)
-    trackers = {c: CameraTracker(c, site.tracker_config(), site.sensor_noise(),
+    trackers = {c: CameraTracker(c, site.tracker_config(), site.tracker_noise(c),
                                  site.sensor.appearance_dim) for c in world.cameras}
     neighbours = site.neighbours_at({})
     nees = []
