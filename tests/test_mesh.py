@@ -9,6 +9,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -515,17 +516,25 @@ def test_up_stops_everything_when_a_child_dies(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "street-sparse",
                              "--port", str(free_port()), "--logs", str(tmp_path)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def children(pattern: str = "services.cli") -> list[int]:
+        # this `up`'s own children only: another run on the machine has processes of
+        # the same names
+        out = subprocess.run(["pgrep", "-P", str(proc.pid), "-f", pattern],
+                             capture_output=True, text=True).stdout
+        return [int(p) for p in out.split()]
+
     try:
-        pattern = "services.cli camera street-sparse --id cam2"
         give_up = time.monotonic() + 60
         pid = None
         while pid is None and time.monotonic() < give_up:
-            out = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True).stdout
+            cams = children("services.cli camera street-sparse --id cam2")
             up = log.is_file() and "cam2: up" in log.read_text()
-            pid = int(out.split()[0]) if out.split() and up else None
+            pid = cams[0] if cams and up else None
             time.sleep(0.2)
         assert pid, "camera agent never started"
         time.sleep(1.0)
+        spawned = children()
         os.kill(pid, signal.SIGKILL)
         code = proc.wait(60)
         err = proc.stderr.read()
@@ -536,8 +545,8 @@ def test_up_stops_everything_when_a_child_dies(tmp_path):
     # its last output, from its log
     assert f"the last lines of {log}" in err and "cam2: up, neighbours cam1" in err
     time.sleep(0.5)
-    left = subprocess.run(["pgrep", "-f", "services.cli .* street-sparse"], capture_output=True,
-                          text=True).stdout.split()
+    left = [p for p in spawned if os.path.exists(f"/proc/{p}")
+            and "services.cli" in Path(f"/proc/{p}/cmdline").read_text(errors="replace")]
     assert left == [], f"orphans: {left}"
 
 
