@@ -76,7 +76,7 @@ def test_cli_replay_prints_the_table_and_writes_the_json(sample_replay):
 
 def test_the_replay_tracker_beats_the_depth_cameras_defaults():
     """REPLAY_TRACKER (see there) against the simulator's defaults on the same
-    detections (seed 0: 81.6 against 21.4)."""
+    detections (seed 0, before velocity was left to the filter: 81.6 against 21.4)."""
     dataset = read_wildtrack(SAMPLE)
     defaults = replay(dataset, Grid(), config=tracker_config_at(ANNOTATION_RATE_HZ,
                                                                 TrackerConfig()))
