@@ -1,4 +1,4 @@
-"""End to end: the whole pipeline on street-busy against the issue's thresholds, on seeds
+"""End to end: the whole pipeline on street-busy against the targets of the README, on seeds
 held out from its tuning, and the `ommatidia run` command as a user runs it."""
 
 import functools
