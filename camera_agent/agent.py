@@ -16,7 +16,7 @@ its autopilot's telemetry says it is (``own_pose``), never the pose in the simul
 sensor frame, which a static camera uses (a static camera's pose is its calibration).
 
 A classifying camera (every drone; every static camera of the static baseline) also runs
-:class:`drone_agent.sharing.SharedBeliefs` (issue 7): after each frame's fuse it fuses
+:class:`drone_agent.sharing.SharedBeliefs`: after each frame's fuse it fuses
 its classifier outputs, publishes its own evidence on ``belief/<cam>``, takes its peers'
 from their concrete keys, and reports each tracker's belief with its estimates; a drone
 hooks its viewpoint decision onto the same moment (``on_estimates``).

@@ -82,8 +82,8 @@ def gallery_scores_update(gallery: np.ndarray, valid: np.ndarray, scores: np.nda
     trackers that were associated (rows of all arguments).
 
     Eq. (7): the component nearest the associated measurement's feature gains 1.
-    Eq. (8) (with the index typo read as l, NOTES.md): the component nearest the
-    gallery centroid gains 1 and the farthest loses 1.
+    Eq. (8) (its condition's index read as l, the gallery component, as in eq. (7)):
+    the component nearest the gallery centroid gains 1 and the farthest loses 1.
     """
     n = gallery.shape[0]
     if n == 0:

@@ -1,8 +1,8 @@
 """Constant-velocity Kalman filtering of cylinders and the Kalman-consensus update.
 
-State x = (x, y, z, w, h, vx, vy) (paper sec. 3.1, with the last two read as velocities,
-see NOTES.md).  The measurement is the cylinder z = (x, y, z, w, h) of eq. (1)-(2), so H
-selects the first five entries; velocity is left to the constant-velocity model, which
+State x = (x, y, z, w, h, vx, vy) (paper sec. 3.1, whose text writes the last two as
+positions; they are the velocities of sec. 4.1's constant-velocity model).  The
+measurement is the cylinder z = (x, y, z, w, h) of eq. (1)-(2), so H selects the first five entries; velocity is left to the constant-velocity model, which
 estimates it from successive positions.
 
 Sec. 4.1 also measures velocity "with the last data association", (p_k - p_last) / dt.

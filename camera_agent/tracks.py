@@ -23,7 +23,8 @@ from .measurement import Measurements
 class TrackerConfig:
     """Tracker parameters.  Defaults follow the paper's sec. 6.4 where its units are
     usable (tau_aLDA, tau_dDTM, the DTM appearance gate, the gallery of 10) and the
-    predecessor tracker (NOTES.md) for births after 2 associations; the rest were chosen
+    predecessor tracker (Casao et al. 2021, the paper's ref. for sec. 4) for births after
+    2 associations; the rest were chosen
     by measurement on the street sequences (``ommatidia report``).
 
     The paper's tau_dLDA = 1 and alpha = 700 belong to a distance scale it does not

@@ -1,4 +1,4 @@
-"""The viewpoint policy's actor at decision time, in numpy (issue 7: < 1 ms a decision).
+"""The viewpoint policy's actor at decision time, in numpy (< 1 ms a decision).
 
 One decision is a forward pass over some 20 set elements: torch spends most of its
 ~1.4 ms there dispatching some 40 small operators; the same arithmetic in numpy takes a

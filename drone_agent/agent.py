@@ -9,7 +9,7 @@ first), then every tau_l = 0.05 s read the telemetry, solve the MPC of eq. (13) 
 the current viewpoint (:class:`drone_agent.pilot.Pilot`) and stream the setpoint.  On
 exit it lands (or holds, by flag).
 
-Viewpoints (issue 7): the drone classifies the people it tracks and shares its evidence
+Viewpoints: the drone classifies the people it tracks and shares its evidence
 with the other drones (:class:`drone_agent.sharing.SharedBeliefs`), and after every frame
 (tau_h at the sites' 4 Hz) chooses its next viewpoint on board with ``policy`` (the
 centre-hover rule, the greedy baseline or the learned network) from its own tracker's

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-#: NOTES: a person counts as classified when its belief's largest entry exceeds this.
+#: The related work: a person counts as classified when its belief's largest entry exceeds this.
 CLASSIFIED_THRESHOLD = 0.95
 
 
@@ -123,10 +123,10 @@ class BeliefTable:
     evidence once; the sum is taken in sorted drone-id order, so two drones holding the
     same evidence compute bit-identical beliefs.
 
-    ``freeze_at``: the update rule of the active-classification work (NOTES.md) fuses an
-    observation only while the belief's maximum is below 0.95; ``freeze_at=0.95`` does
-    that, ``None`` (the paper's eq. (10) as written) keeps updating.  Issue 7 asks to
-    measure both.  The test is on the global belief before each call to :meth:`observe`
+    ``freeze_at``: the update rule of the active-classification work (Serra-Gomez et
+    al. 2023) fuses an observation only while the belief's maximum is below 0.95; ``freeze_at=0.95`` does
+    that, ``None`` (the paper's eq. (10) as written) keeps updating.  Both are
+    measured (README).  The test is on the global belief before each call to :meth:`observe`
     (the belief the drone acts on).  Freezing stops only this drone's own evidence: what
     other drones send is still fused, so every drone keeps the same global belief.
     """

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-#: The policy's period tau_h (NOTES: 0.25 s).
+#: The policy's period tau_h (the related work: 0.25 s).
 STEP_S = 0.25
 #: Below this speed a tracker's velocity gives no usable heading.
 MIN_HEADING_SPEED_M_S = 0.2

@@ -1,4 +1,4 @@
-"""The greedy baseline of the viewpoint policy (issue 7): each drone in turn claims the
+"""The greedy baseline of the viewpoint policy: each drone in turn claims the
 nearest unclassified person that no earlier drone has claimed and flies to its frontal
 viewpoint.
 

@@ -1,5 +1,5 @@
 """Behaviour cloning of the greedy baseline, DAgger style: the learned policy's warm start
-(issue 7).
+(paper sec. 5.2).
 
 Pure PPO from scratch did not reach the greedy baseline on a 2-core CPU (a 41k-step run:
 mean return -95 against greedy's +102, README), so training starts from a policy that
@@ -40,9 +40,9 @@ from drone_agent.training_env import EnvConfig, TrainingEnv, greedy_actions
 def scene_like_env() -> EnvConfig:
     """The training arena of the imitation phase: the project's scenes' footprint (street
     97 m x 27 m, font 97 m x 50 m) and up to their busiest crowd (15 people), so the
-    clone has seen the distances and counts it meets in `ommatidia run` (the NOTES'
-    50 m x 50 m arena with up to 12 never puts the drones 90 m apart, as the street's
-    start does); everything else as in the NOTES' arena."""
+    clone has seen the distances and counts it meets in `ommatidia run` (the related
+    work's 50 m x 50 m arena with up to 12 never puts the drones 90 m apart, as the street's
+    start does); everything else as in the related work's arena."""
     return EnvConfig(arena_m=(100.0, 40.0), persons=(1, 15))
 
 

@@ -45,8 +45,8 @@ solver reached every goal (worst final error 0.035 m) and no plan left the fence
 Median ratios 1 : 1.4 : 3.9 (run to run the figures move by about 10 %).  sqpmethod +
 qrqp has the lowest median and never failed here; its tail is the longest (a few solves
 in a thousand over 10 ms, when qrqp needs many active-set changes); fatrop's p95 is as
-good but it failed 5 of 12569 steps.  (c) The greedy viewpoint policy's flight (issue 7:
-a new viewpoint 3 m in front of a walking person every 0.25 s, often 1-3 m from a drone
+good but it failed 5 of 12569 steps.  (c) The greedy viewpoint policy's flight (a new
+viewpoint 3 m in front of a walking person every 0.25 s, often 1-3 m from a drone
 still moving at 2-3 m/s; `ommatidia run street-busy --drones 2 --seed 1 --frames 60`,
 434 solves, alone on the machine): sqpmethod + qrqp cycled through active sets and hit
 max_iter on 5 solves, 26-38 s each (capping qrqp at 50 or 200 iterations still left 5

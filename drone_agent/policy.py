@@ -1,4 +1,4 @@
-"""The learned viewpoint policy of paper section 5.2 (issue 7): eq. (11)-(12) in torch.
+"""The learned viewpoint policy of paper section 5.2: eq. (11)-(12) in torch.
 
 What one drone sees is a *set*: one element per tracked person, plus one per other drone.
 Each element is split, as in the paper, into a physical part o^p (where it is and how it
@@ -11,8 +11,8 @@ moves, in this drone's frame) and a class part o^c (what is known about its logo
 * "information" is H(uniform) - H(belief), in bits, divided by log2(G) so it lies in
   [0, 1]; *global* uses the belief shared by all drones, *local* this drone's own last
   measurement of the person (uniform when it did not see the person in its last image).
-* "classified" is 1 when the global belief's largest entry is above 0.95 (NOTES).
-* Choice: the relative heading is given as (cos, sin) rather than the NOTES' one angle:
+* "classified" is 1 when the global belief's largest entry is above 0.95 (the related work).
+* Choice: the relative heading is given as (cos, sin) rather than the related work's one angle:
   no jump at +-180 degrees, and a person whose heading is unknown (a tracker's heading
   comes from its velocity, so a person standing still has none) gets (0, 0).
 * Choice: the other drones are elements of the same set with ``is_drone = 1``, their
@@ -37,7 +37,7 @@ viewpoint's offset in this drone's frame over 10 m and its yaw offset over pi
 * Choice: the action is *clipped* to [-1, 1] where it is used (:func:`action_to_viewpoint`),
   not squashed by tanh, so PPO's log-probabilities are those of the plain Gaussian.
 * Choice: the value is a linear layer on e^2 (the paper) of a *separate* encoder of the
-  same shape (NOTES: no layers shared between policy and value), so the value loss cannot
+  same shape (the related work: no layers shared between policy and value), so the value loss cannot
   disturb the policy's features; only the actor runs at decision time.
 * Any number of elements works, zero included: padded elements are masked out of every
   softmax, and with nothing to attend to eq. (12) leaves the seed alone.
@@ -66,14 +66,14 @@ ACTION_DIM = 3
 #: Relative positions are divided by this, so people within a camera's reach are O(1).
 POSITION_SCALE_M = 10.0
 #: The action is read as a viewpoint up to this far (x and y each) in training and in the
-#: system alike (see :func:`action_to_viewpoint`).  Choice: 10 m, not the NOTES' 3 m: the
+#: system alike (see :func:`action_to_viewpoint`).  Choice: 10 m, not the related work's 3 m: the
 #: MPC flies at up to 5 m/s and slows for a goal it is about to reach, so with 3 m
 #: viewpoints the drones flew street-busy seed 3 at mean 1.9-2.0 m/s, never above 3.8,
 #: while greedy's farther viewpoints had them at 4.2-4.9 m/s 10 % of the time.
 VIEWPOINT_REACH_M = 10.0
 #: The viewpoint's yaw is the drone's yaw + a_yaw * pi: any heading is reachable.
 VIEWPOINT_YAW_REACH_RAD = math.pi
-#: NOTES: a yaw change of up to 60 deg/s over one step (the training drone's turn rate).
+#: The related work: a yaw change of up to 60 deg/s over one step (the training drone's turn rate).
 YAW_STEP_RAD = math.radians(60.0) * STEP_S
 #: Log-std bounds of the action Gaussian (std from 0.007 to 7.4).
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
@@ -206,10 +206,11 @@ def encode_observation(person_xy: np.ndarray, person_velocity: np.ndarray,
 def action_to_viewpoint(drone_pose: np.ndarray, action: np.ndarray) -> np.ndarray:
     """The recommended viewpoint (x, y, yaw) (..., 3) for an action (..., 3).
 
-    The action is clipped to [-1, 1] (the policy's Gaussian is not squashed).  NOTES'
-    test-time reading: the viewpoint is the current position + R(yaw) * reach * a_xy
+    The action is clipped to [-1, 1] (the policy's Gaussian is not squashed).  The
+    related work's test-time reading: the viewpoint is the current position + R(yaw) * reach * a_xy
     (reach :data:`VIEWPOINT_REACH_M`); its yaw is the drone's + pi * a_yaw.  Choice: the
-    action means this *viewpoint* in training as well (the NOTES' training reading, a displacement of up to one step,
+    action means this *viewpoint* in training as well (the related work's training
+    reading, a displacement of up to one step,
     made a policy that learned "go there" overshoot 6x when its action was read as a
     3 m viewpoint): the training drone flies towards the viewpoint at its speed limit
     (:func:`move_towards`) and the system hands the same viewpoint to the MPC, so one
@@ -246,7 +247,7 @@ def move_towards(drone_pose: np.ndarray, viewpoint: np.ndarray, move_m: float,
     """The pose (..., 3) after one step of a drone at ``drone_pose`` flying to
     ``viewpoint``: straight at it by at most ``move_m``, turning towards its yaw (the
     short way) by at most ``turn_rad``; the training environment's stand-in for the
-    MPC, whose speed and yaw-rate limits these are (NOTES: 2 m/s, 60 deg/s)."""
+    MPC, whose speed and yaw-rate limits these are (the related work: 2 m/s, 60 deg/s)."""
     pose = np.asarray(drone_pose, dtype=float)
     viewpoint = np.asarray(viewpoint, dtype=float)
     offset = viewpoint[..., :2] - pose[..., :2]

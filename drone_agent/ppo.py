@@ -1,4 +1,4 @@
-"""PPO for the viewpoint policy (paper section 5.2.1; NOTES' hyper-parameters).
+"""PPO for the viewpoint policy (paper section 5.2.1; the related work's hyper-parameters).
 
 The clipped surrogate of Schulman et al. (2017) plus an adaptive KL penalty and an
 entropy bonus (the paper's "surrogate loss and KL-divergence term ... entropy
@@ -6,7 +6,7 @@ regularization"), advantages by GAE, every drone of every environment a sample o
 same shared policy with its own reward stream, and a curriculum over the number of
 persons.
 
-Defaults are the NOTES' (lr 3e-4, gamma 0.99, GAE lambda 0.95, clip 0.3, entropy 0.001,
+Defaults are the related work's (lr 3e-4, gamma 0.99, GAE lambda 0.95, clip 0.3, entropy 0.001,
 KL coefficient 0.2 adapted towards 0.01, minibatch 256) except two, scaled for a 2-core
 CPU: a batch of 16 environments x 2 drones x 128 steps = 4096 samples instead of 16000,
 and 10 epochs over it instead of 30.  Where the paper is silent: the value loss is
@@ -38,7 +38,7 @@ from drone_agent.policy import ObservationBatch, ViewpointPolicy
 from drone_agent.training_env import EnvConfig, TrainingEnv
 
 #: (fraction of the training steps from which a stage applies, fewest, most persons):
-#: NOTES' curriculum, 1-12 persons, then 1-6.
+#: the related work's curriculum, 1-12 persons, then 1-6.
 DEFAULT_CURRICULUM = ((0.0, 1, 12), (0.5, 1, 6))
 
 
@@ -250,8 +250,8 @@ def plot_learning_curve(csv_path: Path, png_path: Path) -> None:
 
 def fine_tune_config(env: EnvConfig) -> PPOConfig:
     """PPO after cloning (`ommatidia train-policy`): in the clone's arena ``env``, with
-    all its person counts from the start (the NOTES' curriculum eases learning from
-    scratch; a clone already copes with a crowd) and a third of the NOTES' step size, so
+    all its person counts from the start (the related work's curriculum eases learning from
+    scratch; a clone already copes with a crowd) and a third of the related work's step size, so
     that the first updates, on a critic still young, cannot undo the clone."""
     return dataclasses.replace(PPOConfig(), env=env, lr=1e-4,
                                curriculum=((0.0, env.persons[0], env.persons[1]),))

@@ -1,4 +1,4 @@
-"""One classifying camera's beliefs as it shares them (issue 7, sec. 5.1): the same core
+"""One classifying camera's beliefs as it shares them (sec. 5.1): the same core
 in `ommatidia run` (bytes handed over in process) and on the mesh (bytes over Zenoh).
 
 A classifying camera (a drone; every static camera of the static baseline) fuses its

@@ -1,6 +1,7 @@
-"""A batched training environment for the viewpoint policy (issue 7, paper section 5.2).
+"""A batched training environment for the viewpoint policy (paper section 5.2).
 
-``E`` independent environments step at once in numpy.  Each is the NOTES' training arena:
+``E`` independent environments step at once in numpy.  Each is the training arena of
+the related work (Serra-Gomez et al. 2023, paper sec. 5.2):
 
 * a rectangle (default 50 m x 50 m), persons spawned at least 1.38 m apart, each walking
   at constant velocity (speed ~ N(1, 0.2) m/s clipped to [0, 1.5], 25 % standing still,
@@ -12,16 +13,17 @@
   recommended viewpoint up to 10 m away (:func:`drone_agent.policy.action_to_viewpoint`,
   the same reading as in the system, where the MPC flies there), and each step of
   tau_h = 0.25 s the drone flies straight towards it by up to 0.5 m and turns towards
-  its yaw by up to 15 degrees (NOTES: 2 m/s and 60 deg/s); drones may fly up to 5 m
+  its yaw by up to 15 degrees (the related work's 2 m/s and 60 deg/s); drones may fly up to 5 m
   beyond the walls (a camera 10 m up sees people from about 2.3 m
   ahead, so without it a person standing at a wall and facing it could never be seen);
 * each step, every drone's image gives the classifier output of
   :mod:`sim_bridge.classifier` for every person in it, from the logo's depth (that of the
   person's foot point, as in :mod:`sim_bridge.sensor`), the person's facing and its
   visible fraction (below), and the shared beliefs are conflated (eq. 10) with every
-  drone's outputs while their largest entry is below 0.95 (NOTES);
-* reward per drone (NOTES): -0.01 ||a_xy|| - 0.01 |a_yaw| for its own motion, with a_xy
-  and a_yaw its displacement and turn over one step's limits (the NOTES' action units,
+  drone's outputs while their largest entry is below 0.95 (the related work's rule);
+* reward per drone (the related work's, paper sec. 5.2): -0.01 ||a_xy|| - 0.01 |a_yaw|
+  for its own motion, with a_xy
+  and a_yaw its displacement and turn over one step's limits (the related work's action units,
   where an action was one step's motion; a far viewpoint costs no more than a near one
   that the drone cannot reach in one step either), plus the
   team's +5 per newly classified person, and +100 with the episode's end when all are
@@ -67,7 +69,8 @@ from sim_bridge.classifier import ClassifierParams, class_probabilities, facing_
 
 @dataclass(frozen=True)
 class EnvConfig:
-    """Everything that defines the training task; defaults from NOTES and the site."""
+    """Everything that defines the training task; defaults from the related work
+    (paper sec. 5.2) and the site."""
 
     arena_m: tuple[float, float] = (50.0, 50.0)
     persons: tuple[int, int] = (1, 12)          # count drawn uniformly at each reset
@@ -87,8 +90,8 @@ class EnvConfig:
     image_size: tuple[int, int] = (1440, 900)
     hfov_deg: float = 90.0
     step_s: float = STEP_S
-    move_m: float = 2.0 * STEP_S                # NOTES: up to 2 m/s
-    turn_rad: float = YAW_STEP_RAD              # NOTES: up to 60 deg/s
+    move_m: float = 2.0 * STEP_S                # the related work's: up to 2 m/s
+    turn_rad: float = YAW_STEP_RAD              # the related work: up to 60 deg/s
     move_cost: float = 0.01
     classified_bonus: float = 5.0
     all_classified_bonus: float = 100.0

@@ -47,14 +47,14 @@ class PolicyError(ValueError):
     """A viewpoint policy that cannot fly: an unknown name, missing or unreadable weights."""
 
 
-#: How a drone chooses where to look (issue 7): the centre-hover rule, the greedy
+#: How a drone chooses where to look: the centre-hover rule, the greedy
 #: baseline, or the learned policy of eq. (11)-(12).
 POLICIES = ("hover", "greedy", "learned")
-#: What drones fly unless told otherwise: the learned policy with the shipped weights
-#: (issue 7), which beats the greedy baseline on street-busy (README).
+#: What drones fly unless told otherwise: the learned policy with the shipped weights,
+#: which beats the greedy baseline on street-busy (README).
 DEFAULT_POLICY = "learned"
 
-#: The greedy drone circles a standing person at the training environment's pace (NOTES:
+#: The greedy drone circles a standing person at the training environment's pace (the related work:
 #: 2 m/s), so that one decision period's step round the circle is what it was trained
 #: and measured with.
 ORBIT_SPEED_M_S = 2.0

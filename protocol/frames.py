@@ -129,7 +129,7 @@ class SensorMessage(WireModel):
     features: Annotated[np.ndarray, Array(np.float32, ("n", "D"))]
     """Appearance features of each detection."""
     class_probs: Annotated[np.ndarray, Array(np.float64, ("n", "G"), non_negative=True)]
-    """The logo classifier's output for each detection (issue 7), uniform where it saw
+    """The logo classifier's output for each detection, uniform where it saw
     no logo; every row a probability vector with no zero (conflation could never undo
     a zero)."""
     class_observed: Annotated[np.ndarray, Array(np.bool_, ("n",))]
@@ -198,7 +198,7 @@ class EstimatesMessage(WireModel):
     """Whether the agent's own detections updated the tracker lately (only those count
     in the ground-plane tracks the evaluator reports, see ``services.evaluator.ground_tracks``)."""
     beliefs: Annotated[np.ndarray, Array(np.float64, ("n", "G"), non_negative=True)]
-    """A classifying agent's global class belief of each tracker (issue 7: what TC and
+    """A classifying agent's global class belief of each tracker (what TC and
     P score); (n, 0) from an agent that does not classify."""
 
     def __len__(self) -> int:

@@ -1,5 +1,5 @@
 """Zenoh access control for a site's mesh: each agent publishes only on its own keys and
-receives only its possible neighbours' (issue 6).
+receives only its possible neighbours'.
 
 The router enforces it, knowing each client by its certificate's common name
 (:mod:`services.certs`), with everything not allowed denied.  A rule is allowed in one

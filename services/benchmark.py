@@ -153,8 +153,8 @@ FAULTS = [(0.0, 0.0), (0.1, 0.0), (0.3, 0.0), (0.5, 0.0), (0.0, 100.0), (0.0, 30
 
 def fault_sweep(scene: str = "street-busy", frames: int | None = None,
                 deadline_ms: float = 100.0, seed: int = 0) -> str:
-    """MOTA / IDF1 of `ommatidia up` with messages between agents lost or delayed
-    (issue 6), every process on this machine, agents waiting ``deadline_ms`` for their
+    """MOTA / IDF1 of `ommatidia up` with messages between agents lost or delayed,
+    every process on this machine, agents waiting ``deadline_ms`` for their
     neighbours as deployed agents do (not `up`'s reproducible 2 s)."""
     import json
     import subprocess

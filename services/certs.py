@@ -1,6 +1,6 @@
 """`ommatidia certs`: a site's certificate authority and one certificate per agent.
 
-The mesh's mutual TLS (issue 6) rests on one site CA: the router accepts a client only
+The mesh's mutual TLS rests on one site CA: the router accepts a client only
 if its certificate was signed by that CA, and the client accepts the router on the
 same terms.  The certificate's common name is the agent's id (``cam1``, ``drone2``,
 ``sim``, ...): the router's access control (:mod:`services.access`) knows an agent by

@@ -1,4 +1,4 @@
-"""Scores of the active classification (issue 7): the paper's TC and P, and the time
+"""Scores of the active classification: the paper's TC and P, and the time
 until everybody is classified correctly.
 
 * TC, "trackers classified": the percentage of trackers whose belief's maximum exceeds

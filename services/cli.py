@@ -315,7 +315,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_train_policy(args: argparse.Namespace) -> int:
-    """The learned policy's recipe (issue 7): DAgger cloning of greedy into ``<stem>.bc.pt``
+    """The learned policy's recipe: DAgger cloning of greedy into ``<stem>.bc.pt``
     (drone_agent.imitation; skipped when that file exists, unless --fresh), then PPO from
     it (drone_agent.ppo, resumable).  One torch thread: the networks' matrices are small
     (more threads only contend on a 2-core machine) and the run is then repeatable."""

@@ -7,7 +7,7 @@ as `ommatidia run` (the same :class:`services.evaluator.Evaluator` does the scor
 Scoring waits for the end so that the evaluator takes no CPU from the agents while they
 run.  A camera that never reports a frame counts as reporting nobody.
 
-Classification (issue 7): the classifying agents' estimates carry each tracker's
+Classification: the classifying agents' estimates carry each tracker's
 belief; the evaluator scores TC / P and the time to classify everybody on them exactly as
 `ommatidia run` does (:class:`services.classification.ClassificationAccumulator`): the
 drones that reported, or every camera of the static baseline.

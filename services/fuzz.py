@@ -1,4 +1,4 @@
-"""Hostile bytes for every decoder on the wire (issue 6): hypothesis strategies, and the
+"""Hostile bytes for every decoder on the wire: hypothesis strategies, and the
 benchmark that runs many cases (``ommatidia bench --fuzz N``).
 
 Every decoder must answer anything with a message or one ``ProtocolError``; any other

@@ -1,4 +1,4 @@
-"""Active perception in `ommatidia run` (issue 7, paper section 5): the classifying
+"""Active perception in `ommatidia run` (paper section 5): the classifying
 cameras' beliefs, shared as on the mesh, the drones' viewpoint decisions, and the
 TC / P scores.
 

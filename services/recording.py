@@ -1,4 +1,4 @@
-"""`ommatidia record` and `ommatidia replay-log`: nothing the mesh says is lost (issue 6).
+"""`ommatidia record` and `ommatidia replay-log`: nothing the mesh says is lost.
 
 The recorder is a service: it subscribes to every key of its site and appends each
 message, as it arrives, to a log file: the agents' tracker messages, estimates (with

@@ -36,7 +36,7 @@ LOG_TAIL_LINES = 20  # of a process that died, printed by `up`
 
 @dataclass(frozen=True)
 class Perception:
-    """How the run classifies (issue 7): the drones' ``policy`` and ``weights``, whether
+    """How the run classifies: the drones' ``policy`` and ``weights``, whether
     beliefs freeze at 0.95, or the ``static_baseline`` instead of drones."""
 
     policy: str = DEFAULT_POLICY

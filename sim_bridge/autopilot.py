@@ -2,7 +2,7 @@
 MAVLink 2 endpoint, so a flight stack (or any ground tool: MAVSDK, MAVProxy, pymavlink)
 talks to it exactly as it would to ArduCopter SITL or PX4 SITL.
 
-Two styles, following what the real SITLs do (see shared/reference/NOTES.md):
+Two styles, following what the real SITLs do:
 
 - ``"ardupilot"``: a TCP server on 5760 + 10 i for drone i (one client at a time, a new
   connection replaces the old one, so a restarted ground station reconnects at once);

@@ -1,4 +1,4 @@
-"""The simulated black-box logo classifier of issue 7 (active perception, paper section 5).
+"""The simulated black-box logo classifier (active perception, paper section 5).
 
 Every person wears one of ``G`` logos on the front of the body.  The classes come in
 look-alike pairs (0, 1), (2, 3), (4, 5), ...: seen obliquely, a logo is mistaken for its

@@ -4,7 +4,7 @@ Publishes every camera's sensor frame on that camera's key and the ground truth 
 evaluator.  In frame-synchronous mode (the default) it waits, before each next frame,
 until every live camera has reported the current one (or ``step_timeout`` passes), which
 makes a run over the mesh reproduce `ommatidia run` exactly.  "Live" is the agent's
-liveliness token: a dead agent is waited for no longer (issue 6: it stalls nobody), one
+liveliness token: a dead agent is waited for no longer (it stalls nobody), one
 that comes back is waited for again, and while no camera is alive at all (the router is
 down: every token vanishes) the sequence holds until the mesh is back.  With
 ``realtime`` it publishes at the site's frame rate whatever the agents do.

@@ -359,7 +359,7 @@ class FlightModel(_Strict):
 
 
 class ClassifierModel(_Strict):
-    """The simulated logo classifier of the active-perception work (issue 7), used by
+    """The simulated logo classifier of the active-perception work (paper sec. 5), used by
     :mod:`sim_bridge.classifier` through :meth:`Site.classifier_params`.
 
     Every built-in site uses the defaults; a site's ``[classifier]`` table may override

@@ -1,4 +1,4 @@
-"""Injected transport faults (issue 6): what --loss and --delay-ms do to the messages
+"""Injected transport faults: what --loss and --delay-ms do to the messages
 between agents, and a run over processes that survives half of them lost."""
 
 import json

@@ -1,5 +1,5 @@
 """Every wire decoder answers hostile bytes with a message or one ProtocolError, never
-anything else (issue 6); absurd but well-formed content is refused by name; what a
+anything else; absurd but well-formed content is refused by name; what a
 decoder lets through cannot break a tracker."""
 
 from functools import cache

@@ -1,6 +1,6 @@
 """The shipped viewpoint-policy weights (drone_agent/weights/) against the rules they must
 beat, on a fixed held-out evaluation in the training environment (README "Active
-perception"): 64 episodes of the NOTES' 50 x 50 m arena with 1-12 people, started
+perception"): 64 episodes of the related work's 50 x 50 m arena with 1-12 people, started
 together from environment seed 1000 (training drew its episodes from seed 0 and
 seed * 1_000_003 + iteration, `ommatidia train-policy`'s default seed 0), each to its
 end (all classified, or the 400-step horizon).

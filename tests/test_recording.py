@@ -1,4 +1,4 @@
-"""Nothing lost (issue 6): the recorder's append-only log, readable after any crash, and
+"""Nothing lost: the recorder's append-only log, readable after any crash, and
 replay-log's metrics equal to the evaluator's."""
 
 import json

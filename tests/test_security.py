@@ -1,4 +1,4 @@
-"""Mutual TLS and access control (issue 6): certificates, the router's rules, and real
+"""Mutual TLS and access control: certificates, the router's rules, and real
 processes on a router that enforces them."""
 
 import json

@@ -1,4 +1,4 @@
-"""SharedBeliefs: a classifying camera's beliefs as it shares them (issue 7)."""
+"""SharedBeliefs: a classifying camera's beliefs as it shares them."""
 
 import numpy as np
 import pytest

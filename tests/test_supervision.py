@@ -1,4 +1,4 @@
-"""Faults (issue 6): `up --restart` brings back a camera agent or the router killed with
+"""Faults: `up --restart` brings back a camera agent or the router killed with
 SIGKILL mid-run; the others go on, the restarted camera takes up its people again, and
 the run completes with metrics."""
 
