@@ -341,7 +341,9 @@ class CameraAgent:
                 return
             start = time.perf_counter()
             frame = s.frame
-            self.tracker.observe(s.frame, s.time, cam, s.boxes, s.depth, s.features)
+            # a monocular camera (``[sensor] depth = false``) places people on the ground
+            self.tracker.observe(s.frame, s.time, cam, s.boxes,
+                                 s.depth if self.site.sensor.depth else None, s.features)
         pub_tracks.put(encode(self.tracker.outgoing()))
         computing = time.perf_counter() - start
         if computing > self.deadline:

@@ -36,6 +36,8 @@ from typing import Protocol
 
 import numpy as np
 
+from .geometry import PinholeCamera
+
 #: Fixed-point / Newton iterations of the distortion inverses; both converge to well
 #: under 1e-6 normalised units (a thousandth of a pixel) within the image in a handful.
 DISTORTION_ITERATIONS = 20
@@ -220,6 +222,18 @@ class CalibratedCamera:
     translation: np.ndarray      # (3,) metres
     width: int
     height: int
+
+    @classmethod
+    def from_pinhole(cls, camera: PinholeCamera, name: str = "") -> "CalibratedCamera":
+        """The same ideal camera (no distortion) as a calibration: what a monocular
+        camera whose pose and intrinsics were surveyed knows, so that its detections can
+        be placed on the ground plane without a depth sensor."""
+        world_to_camera = camera.rotation[:, [1, 2, 0]].T  # rows: right, down, forward
+        intrinsic = np.array([[camera.focal, 0.0, camera.cx], [0.0, camera.focal, camera.cy],
+                              [0.0, 0.0, 1.0]])
+        return cls(name, intrinsic, TsaiLens(0.0), world_to_camera,
+                   -world_to_camera @ np.asarray(camera.position, dtype=float),
+                   int(camera.width), int(camera.height))
 
     # -- what code written for PinholeCamera reads ---------------------------------------
     @property

@@ -171,15 +171,15 @@ def frame_measurements(camera: PinholeCamera | CalibratedCamera, boxes: np.ndarr
                        depth: np.ndarray | None, features: np.ndarray,
                        noise: SensorNoise) -> Measurements:
     """A camera frame's measurements: eq. (1)-(2) with the sensor's depth where it has
-    one, the calibrated ground plane where it has none (``depth`` None); R includes the
-    camera's own pose uncertainty (:func:`pose_uncertainty_covariance`)."""
+    one, the calibrated ground plane where it has none (``depth`` None: a monocular
+    camera; an ideal :class:`PinholeCamera` is a calibration without distortion); R
+    includes the camera's own pose uncertainty (:func:`pose_uncertainty_covariance`)."""
     if depth is not None:
         meas = cylinder_measurements(camera, boxes, depth, features, noise)
-    elif isinstance(camera, CalibratedCamera):
-        meas = ground_plane_measurements(camera, boxes, features, noise)
     else:
-        raise TypeError(f"detections without depth need a CalibratedCamera to put them on "
-                        f"the ground, got {type(camera).__name__}")
+        if not isinstance(camera, CalibratedCamera):
+            camera = CalibratedCamera.from_pinhole(camera)
+        meas = ground_plane_measurements(camera, boxes, features, noise)
     meas.R[:, :3, :3] += pose_uncertainty_covariance(
         meas.z[:, :2] - camera.position[:2], noise.pose_position_std_m,
         np.radians(noise.pose_yaw_std_deg))
@@ -257,4 +257,30 @@ def boxes_unoccluded(boxes: np.ndarray, depth: np.ndarray) -> np.ndarray:
     :attr:`~camera_agent.tracks.TrackerConfig.gallery_front_boxes`)."""
     nearer = np.asarray(depth)[None, :] < np.asarray(depth)[:, None]
     return ~(_overlaps(boxes) & nearer).any(axis=1)
+
+
+def in_clear_view(camera, cylinders: np.ndarray, others: np.ndarray | None = None
+                  ) -> np.ndarray:
+    """Whether a camera would see each person of ``cylinders`` (n, >=5: x, y, z, w, h)
+    whole: in front of it, the box inside the image, and no nearer person's box of
+    ``cylinders`` or of ``others`` (m, >=5, e.g. this frame's measurements) over it.
+
+    A tracker in clear view that got no detection is evidence that its person is not
+    where it thinks (sec. 4.2 has only misses; a miss behind someone says nothing, a
+    miss in the open says the person has gone), which is what stops a tracker that lost
+    its person from being reported as it coasts off on its last velocity."""
+    cyl = np.asarray(cylinders, dtype=float)[:, :5]
+    if others is not None and len(others):
+        cyl = np.concatenate([cyl, np.asarray(others, dtype=float)[:, :5]])
+    n = len(cylinders)
+    if n == 0:
+        return np.zeros(0, dtype=bool)
+    boxes, depth = camera.cylinder_boxes(cyl[:, :3], cyl[:, 3], cyl[:, 4])
+    inside = (np.isfinite(boxes).all(axis=1) & (depth > 0)
+              & (boxes[:, 0] >= 0) & (boxes[:, 1] >= 0)
+              & (boxes[:, 2] <= camera.width) & (boxes[:, 3] <= camera.height))
+    clear = np.zeros(len(cyl), dtype=bool)
+    where = np.flatnonzero(inside)
+    clear[where] = boxes_unoccluded(boxes[where], depth[where])
+    return clear[:n]
 

@@ -123,8 +123,9 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
             # a drone places what it sees where its own telemetry says it is
             known = {c: s.camera for c, s in sensed.items()} | (
                 fleet.estimated_cameras() if fleet is not None else {})
-            observations = {c: (known[c], s.boxes, s.depth, s.features)
-                            for c, s in sensed.items()}
+            # monocular cameras (``[sensor] depth = false``) place people on the ground
+            observations = {c: (known[c], s.boxes, s.depth if sensor.depth else None,
+                                s.features) for c, s in sensed.items()}
             t1 = time.perf_counter()
             if mode == "centralized":
                 central.step(truth.frame, truth.time, observations)

@@ -32,11 +32,18 @@ from camera_agent.measurement import SensorNoise
 from camera_agent.tracks import TrackerConfig, global_id_base
 
 from .classifier import ClassifierParams
+from .data import DATA_PREFIX, resolve_data_path
 
 SCENES_DIR = Path(__file__).with_name("scenes")
-BASE_SITES = ("street", "font")
+BASE_SITES = ("street", "font", "plaza")
 SEQUENCES = ("street-sparse", "street-medium", "street-busy", "street-crowd",
              "font-sparse", "font-medium", "font-busy", "street-busy-mismatched")
+#: Crowds on the plaza (beyond the paper): a recorded one and simulated ones, each also
+#: with monocular cameras; two with a complete graph instead of the ring.
+PLAZA_SEQUENCES = ("plaza-students01", "plaza-20", "plaza-50", "plaza-100",
+                   "plaza-students01-monocular", "plaza-20-monocular",
+                   "plaza-50-monocular", "plaza-100-monocular",
+                   "plaza-students01-complete", "plaza-50-complete")
 # Cameras and drones may sit outside the walkable bounds (on a facade, a pole, in the
 # air beside the area) but not absurdly far: this catches swapped or mistyped
 # coordinates without constraining real layouts.
@@ -132,7 +139,8 @@ class PedestrianSpec(_Strict):
     count: Annotated[int, Field(ge=0)] | None = None
     trajectory_file: str | None = Field(
         None, description="recorded trajectories, path relative to the site file's "
-                          "folder; format by trajectory_format")
+                          "folder, or data:path under the shared data folder "
+                          "(sim_bridge.data); format by trajectory_format")
     trajectory_format: Literal["csv", "obsmat"] = Field(
         "csv", description="csv: header frame,id,x,y, frames at the site's frame rate; "
                            "obsmat: ETH / UCY obsmat.txt (frame id x z y vx vz vy), rows "
@@ -198,6 +206,10 @@ class SensorModel(_Strict):
         0.02, description="depth noise std grows by this much per metre of range")
     depth_noise_abs: PositiveFloat = Field(
         0.05, description="depth noise std at zero range, m (std = rel*range + abs)")
+    depth: bool = Field(
+        True, description="whether the cameras carry a depth sensor (stereo, time of "
+                          "flight); false: calibrated monocular cameras, whose trackers "
+                          "place each foot point on the ground plane")
     appearance_dim: Annotated[int, Field(ge=16)] = Field(
         512, description="dimension of the unit appearance feature")
     appearance_same: Annotated[float, Field(gt=0, lt=1)] = Field(
@@ -423,7 +435,8 @@ class Site(_Strict):
     edges: list[tuple[int, int]] = Field(default_factory=list)
     cameras: list[CameraSpec] = Field(min_length=1)
     graph: list[tuple[str, str]] = Field(
-        default_factory=list, description="undirected communication edges between cameras")
+        default_factory=list, description="undirected communication edges between cameras, "
+                                          "or \"complete\": every pair of cameras")
     drones: list[DroneSpec] = Field(default_factory=list)
     baseline_cameras: list[CameraSpec] = Field(
         default_factory=list, description="the static baseline's extra cameras (the paper's "
@@ -508,6 +521,18 @@ class Site(_Strict):
             for i, c in enumerate(cameras):
                 _check_near(c.position, bounds, f"camera {i} ('{c.id}') position")
         return cameras
+
+    @field_validator("graph", mode="before")
+    @classmethod
+    def _complete_graph(cls, graph, info: ValidationInfo):
+        """``graph = "complete"``: every camera talks to every other, in camera order."""
+        if not isinstance(graph, str):
+            return graph
+        if graph != "complete":
+            raise ValueError(f"should be a list of [camera, camera] edges or \"complete\", "
+                             f"got {graph!r}")
+        ids = [c.id for c in info.data.get("cameras") or []]
+        return [(a, b) for i, a in enumerate(ids) for b in ids[i + 1:]]
 
     @field_validator("graph")
     @classmethod
@@ -713,8 +738,9 @@ def _check_near(point: Point3, bounds: Bounds, what: str) -> None:
 
 # -- loading ----------------------------------------------------------------------------
 def builtin_sites() -> list[str]:
-    """Names of the built-in sequences (the bases 'street' and 'font' load too)."""
-    return list(SEQUENCES)
+    """Names of the built-in sequences (the bases 'street', 'font' and 'plaza' load
+    too); ``plaza-students01*`` replay shared data (:mod:`sim_bridge.data`)."""
+    return list(SEQUENCES + PLAZA_SEQUENCES)
 
 
 def _format_loc(loc: tuple) -> str:
@@ -735,7 +761,7 @@ def _format_errors(label: str, err: ValidationError) -> str:
 def _resolve(name_or_path: str | Path, relative_to: Path | None) -> tuple[Path, str]:
     """The file a site reference means and the label used for it in messages."""
     text = str(name_or_path)
-    if isinstance(name_or_path, str) and text in BASE_SITES + SEQUENCES:
+    if isinstance(name_or_path, str) and text in BASE_SITES + SEQUENCES + PLAZA_SEQUENCES:
         return SCENES_DIR / f"{text}.toml", f"{text}.toml"
     path = Path(text)
     if relative_to is not None and not path.is_absolute():
@@ -757,7 +783,8 @@ def _read_tree(path: Path, label: str, chain: tuple[Path, ...]) -> dict:
     if not path.is_file():
         hint = ""
         if not chain and path.suffix != ".toml":
-            hint = f" (and not a built-in scene: {', '.join(SEQUENCES + BASE_SITES)})"
+            hint = (f" (and not a built-in scene: "
+                    f"{', '.join(SEQUENCES + PLAZA_SEQUENCES + BASE_SITES)})")
         raise SiteError(f"{label}: file not found{hint}")
     if path.resolve() in chain:
         raise SiteError(f"{label}: base: inheritance cycle through this file")
@@ -769,8 +796,16 @@ def _read_tree(path: Path, label: str, chain: tuple[Path, ...]) -> dict:
         raise SiteError(f"{label}: not a UTF-8 text file") from None
     peds = data.get("pedestrians")
     if isinstance(peds, dict) and isinstance(peds.get("trajectory_file"), str):
-        # Anchor the CSV to the file that names it, so an inherited path still works.
-        peds["trajectory_file"] = str((path.parent / peds["trajectory_file"]).resolve())
+        named = peds["trajectory_file"]
+        if named.startswith(DATA_PREFIX):
+            try:
+                peds["trajectory_file"] = str(resolve_data_path(named))
+            except ValueError as err:
+                raise SiteError(f"{label}: pedestrians.trajectory_file: {err}") from None
+        else:
+            # Anchor the file to the site file that names it, so an inherited path
+            # still works.
+            peds["trajectory_file"] = str((path.parent / named).resolve())
     base = data.pop("base", None)
     if base is None:
         return data

@@ -14,17 +14,7 @@ from pathlib import Path
 
 import pytest
 
-
-def data_root() -> Path | None:
-    """The shared data folder, or None where this machine has none: ``OMMATIDIA_DATA``,
-    else ``shared/data`` beside the checkout or beside any folder above it (a worktree or
-    a clone one level further down still finds it)."""
-    if "OMMATIDIA_DATA" in os.environ:
-        root = Path(os.environ["OMMATIDIA_DATA"])
-        return root if root.is_dir() else None
-    checkout = Path(__file__).resolve().parents[1]
-    return next((above / "shared" / "data" for above in checkout.parents
-                 if (above / "shared" / "data").is_dir()), None)
+from sim_bridge.data import data_root, where_data_is_looked_for
 
 
 def under_ci() -> bool:
@@ -47,10 +37,7 @@ def shared(relative: str) -> Path:
     CI, else a skip) naming the path looked for where this machine does not have it."""
     root = data_root()
     if root is None:
-        where = (f"OMMATIDIA_DATA={os.environ['OMMATIDIA_DATA']}, not a folder"
-                 if "OMMATIDIA_DATA" in os.environ
-                 else "shared/data beside the checkout or any folder above it")
-        missing(f"shared data {relative} (looked for {where})",
+        missing(f"shared data {relative} (looked for {where_data_is_looked_for()})",
                 "set OMMATIDIA_DATA=/path/to/data")
     path = root / relative
     if not path.exists():

@@ -204,11 +204,20 @@ def test_observe_without_depth_tracks_on_the_ground():
     np.testing.assert_allclose(np.sort(est.x[:, 0]), base[:, 0], atol=0.1)
 
 
-def test_no_depth_needs_a_calibrated_camera():
-    cam = PinholeCamera.from_fov(1440, 900, 90.0, (0, 0, 6), 0.0, 20.0)
-    with pytest.raises(TypeError, match="CalibratedCamera"):
-        frame_measurements(cam, np.array([[700.0, 300, 740, 500]]), None,
-                           np.zeros((1, 4), np.float32), SensorNoise())
+def test_a_pinhole_without_depth_is_its_own_calibration():
+    """A monocular ideal camera: the pinhole and its calibration project alike, and a
+    box without depth lands on the ground where the person stands."""
+    cam = PinholeCamera.from_fov(1440, 900, 90.0, (0, 0, 6), 30.0, 20.0)
+    calibrated = CalibratedCamera.from_pinhole(cam)
+    people = np.array([[12.0, 6.0, 0.0], [9.0, 2.0, 1.7]])
+    for got, want in zip(calibrated.project(people), cam.project(people)):
+        np.testing.assert_allclose(got, want, atol=1e-9)
+    base = np.array([[12.0, 6.0, 0.0]])
+    boxes, _ = cam.cylinder_boxes(base, np.full(1, 0.5), np.full(1, 1.8))
+    meas = frame_measurements(cam, boxes, None, np.zeros((1, 4), np.float32), SensorNoise())
+    np.testing.assert_allclose(meas.z[0, :2], base[0, :2], atol=0.05)
+    # the height is read off the box at the near foot point's depth, a little short
+    np.testing.assert_allclose(meas.z[0, 4], 1.8, atol=0.15)
 
 
 # -- Tsai / PETS 2009 --------------------------------------------------------------------
