@@ -45,6 +45,10 @@ POSE_MARGIN_M = 30.0
 # far finer than any path width, so a segment that leaves the area is caught.
 EDGE_CHECK_STEP_M = 0.05
 PEDESTRIAN_SOURCES = {"count", "trajectory_file"}
+#: The [pedestrians] keys of simulated crowd behaviour (groups, stands, turning back).
+CROWD_KEYS = frozenset({"group_fraction", "group_size_min", "group_size_max",
+                        "group_spacing_m", "stop_rate_per_min", "stand_time_min_s",
+                        "stand_time_max_s", "turn_back_probability", "standing_fraction"})
 
 Point2 = tuple[float, float]
 Point3 = tuple[float, float, float]
@@ -127,6 +131,13 @@ class PedestrianSpec(_Strict):
 
     Exactly one of ``count`` and ``trajectory_file`` is given.  The body parameters apply
     to both (a replayed trajectory has no heights or attribute classes of its own).
+
+    The crowd keys (:data:`CROWD_KEYS`) give simulated walkers what real crowds such as
+    UCY's students have and a lone random walk lacks: groups of 2-4 walking side by side,
+    people and groups who stop and stand a while, turning on the spot, and turning back
+    the way they came.  Their defaults switch all of it off, so a site without them walks
+    exactly as before; with a trajectory_file they are errors (recorded people already
+    do whatever they did).
     """
 
     count: Annotated[int, Field(ge=0)] | None = None
@@ -154,6 +165,28 @@ class PedestrianSpec(_Strict):
     height_max: PositiveFloat = 1.95
     classes: Annotated[int, Field(gt=0)] = Field(6, description="number of shirt-logo "
                                                                 "attribute classes")
+    group_fraction: Fraction = Field(
+        0.0, description="fraction of the people who walk in groups (rounded to whole "
+                         "people; any left over too few for a group walk alone)")
+    group_size_min: Annotated[int, Field(ge=2)] = Field(
+        2, description="group sizes are uniform in [group_size_min, group_size_max]")
+    group_size_max: Annotated[int, Field(ge=2)] = 4
+    group_spacing_m: PositiveFloat = Field(
+        0.8, description="side-by-side distance between neighbouring members' centres, m, "
+                         "across the walking direction; at least a body's width "
+                         "(2 * radius)")
+    stop_rate_per_min: NonNegativeFloat = Field(
+        0.0, description="how often a walking person or group stops to stand: Poisson "
+                         "rate per minute of walking (a group stops together)")
+    stand_time_min_s: NonNegativeFloat = Field(
+        5.0, description="stands last uniformly between stand_time_min_s and "
+                         "stand_time_max_s, s; standing people turn on the spot")
+    stand_time_max_s: NonNegativeFloat = 30.0
+    turn_back_probability: Fraction = Field(
+        0.0, description="chance that a person or group ending a stand turns back toward "
+                         "the waypoint it came from")
+    standing_fraction: Fraction = Field(
+        0.0, description="fraction of the people and groups standing at the first frame")
 
     @model_validator(mode="after")
     def _one_source(self, info: ValidationInfo) -> "PedestrianSpec":
@@ -165,11 +198,36 @@ class PedestrianSpec(_Strict):
                          and k != "trajectory_file")
         if self.trajectory_file is None and placing:
             raise ValueError(f"{', '.join(placing)} need a trajectory_file")
+        if self.stand_time_min_s > self.stand_time_max_s:
+            raise ValueError("need stand_time_min_s <= stand_time_max_s")
+        if self.group_size_min > self.group_size_max:
+            raise ValueError("need group_size_min <= group_size_max")
+        if self.group_fraction > 0 and self.group_spacing_m < 2 * self.radius:
+            raise ValueError(f"group_spacing_m {self.group_spacing_m:g} is less than a body's "
+                             f"width (2 * radius = {2 * self.radius:g} m): members would "
+                             "overlap")
+        crowd = sorted(CROWD_KEYS & self.model_fields_set)
+        if self.trajectory_file is not None and crowd:
+            raise ValueError(f"{', '.join(crowd)}: only for simulated walkers (count), not "
+                             "with a trajectory_file")
+        if self.group_fraction > 0 and self.grouped_count() < self.group_size_min:
+            raise ValueError(f"group_fraction {self.group_fraction:g} of count "
+                             f"{self.count or 0} puts {self.grouped_count()} in groups, fewer "
+                             f"than group_size_min = {self.group_size_min}: no group can form")
         if self.trajectory_file is not None:
             root = Path((info.context or {}).get("root", "."))
             if not (root / self.trajectory_file).is_file():
                 raise ValueError(f"trajectory_file '{self.trajectory_file}' not found")
         return self
+
+    def grouped_count(self) -> int:
+        """How many of the ``count`` walkers walk in groups: group_fraction of them,
+        rounded half up."""
+        return math.floor(self.group_fraction * (self.count or 0) + 0.5)
+
+    def group_width(self) -> float:
+        """Side to side across the widest possible group, bodies included, m."""
+        return (self.group_size_max - 1) * self.group_spacing_m + 2 * self.radius
 
 
 class SensorModel(_Strict):
@@ -619,6 +677,18 @@ class Site(_Strict):
     def _walkers_have_graph(cls, spec, info: ValidationInfo):
         if spec.count and not info.data.get("edges"):
             raise ValueError("simulated pedestrians need waypoints and edges to walk on")
+        rects = cls._rects_from(info.data)
+        if spec.group_fraction > 0 and rects is not None:
+            # A group must fit across the widest path: the narrower side of the widest
+            # walkable rectangle (a sidewalk's width, not its length).
+            widest = float(np.max(np.minimum(rects[:, 2] - rects[:, 0],
+                                             rects[:, 3] - rects[:, 1])))
+            if spec.group_width() > widest:
+                raise ValueError(
+                    f"group_size_max, group_spacing_m: a group of {spec.group_size_max} is "
+                    f"{spec.group_width():g} m wide ((group_size_max - 1) * group_spacing_m "
+                    f"+ 2 * radius), more than the widest walkable rectangle's narrower side "
+                    f"({widest:g} m)")
         return spec
 
     @staticmethod
