@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -17,6 +18,7 @@ from sim_bridge.site import SiteError, load_site
 from .export import TrackFileError
 from .mesh import MeshError
 from .pipeline import MODES, RunRecord, run_scene
+from .plots import DEFAULT_TRAIL_S
 from .replay import ReplayError
 from .report import ReportError
 
@@ -103,8 +105,32 @@ def show_and_save(rec, table: str, json_path: str | None) -> None:
         print(f"metrics: {json_path}")
 
 
+def unseen_warning(rec: RunRecord) -> str | None:
+    """One line when a replayed trajectory file puts people where no static camera sees
+    them (:meth:`RunRecord.unseen`): the evaluator keeps everyone present in the
+    ground-plane ground truth, so they count as misses there."""
+    unseen = rec.unseen()
+    if unseen is None or not unseen["unseen_person_frames"]:
+        return None
+    ranges = [str(a) if a == b else f"{a}-{b}" for a, b in unseen["frame_ranges"]]
+    shown = ", ".join(ranges[:MAX_RANGES_SHOWN]) + (
+        f", ... ({len(ranges)} stretches)" if len(ranges) > MAX_RANGES_SHOWN else "")
+    who = "unless a drone sees them" if rec.drones else "no tracker can avoid"
+    return (f"{rec.site.name}: {unseen['never_seen']} of {unseen['people']} people are never "
+            f"inside any static camera's view, {unseen['unseen_person_frames']} of "
+            f"{unseen['person_frames']} person-frames are outside every view (frames "
+            f"{shown}); the ground plane still scores them, as misses {who}")
+
+
+#: How many stretches of frames the unseen-people warning names (the JSON has them all).
+MAX_RANGES_SHOWN = 6
+
+
 def emit(rec: RunRecord, args: argparse.Namespace, label: str) -> int:
     """Print the table and write --json / --out / --plot; 130 if the run was cut short."""
+    warning = unseen_warning(rec)
+    if warning:
+        print(f"warning: {warning}", file=sys.stderr)
     show_and_save(rec, metrics_table(rec), args.json)
     if args.out:
         write_outputs(rec, Path(args.out))
@@ -113,7 +139,8 @@ def emit(rec: RunRecord, args: argparse.Namespace, label: str) -> int:
         from .plots import birds_eye
         plot = Path(args.plot or (Path(args.out or ".") /
                                   f"{rec.site.name}_{rec.mode}_seed{rec.seed}.png"))
-        birds_eye(rec.site, rec.truth_rows, rec.network_rows, plot, label)
+        birds_eye(rec.site, rec.truth_rows, rec.network_rows, plot, label,
+                  getattr(args, "trail_s", DEFAULT_TRAIL_S))
         print(f"bird's-eye view: {plot}")
     return 130 if rec.interrupted else 0
 
@@ -443,6 +470,21 @@ def _seed_list(text: str) -> tuple[int, ...]:
     return seeds
 
 
+def _trail_seconds(text: str) -> float:
+    """--trail-s: positive seconds, or 'all' (every frame: infinity)."""
+    if text.strip().lower() == "all":
+        return math.inf
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds or 'all', "
+                                         f"got {text!r}") from None
+    if not 0 < value < math.inf:
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds or 'all', "
+                                         f"got {text!r}")
+    return value
+
+
 def _positive_float(text: str) -> float:
     try:
         value = float(text)
@@ -512,6 +554,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--plot", metavar="PATH", default=None,
                      help="bird's-eye PNG path (default: in --out or the current folder;"
                           " 'none' to skip)")
+    run.add_argument("--trail-s", type=_trail_seconds, default=DEFAULT_TRAIL_S,
+                     metavar="S|all",
+                     help="seconds of trail the bird's-eye PNG draws, up to the last frame "
+                          f"(default {DEFAULT_TRAIL_S:g}), or 'all' for every frame")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.add_argument("--drones", type=_non_negative, default=0, metavar="N",
                      help="fly the site's first N drones (in-process) as mobile cameras "

@@ -16,8 +16,8 @@ from camera_agent.manager import TrackEstimates
 from sim_bridge.sensor import truth_boxes
 from sim_bridge.site import Site
 
-from .metrics import (GROUND_GATE_M, IMAGE_IOU, GroundPlaneAccumulator, ImagePlaneAccumulator,
-                      median_score)
+from .metrics import (FAR_TRACK_M, GROUND_GATE_M, IMAGE_IOU, FarTrackCount,
+                      GroundPlaneAccumulator, ImagePlaneAccumulator, median_score)
 
 
 class Truth(Protocol):
@@ -127,21 +127,24 @@ def ground_tracks(reports: dict[str, TrackEstimates], rule: GroundRule = REPORTI
 
 
 class GroundPlaneScores:
-    """One tracker's ground-plane scores (``GROUND_GATE_M``, sec. 6.2) under every rule
-    of :data:`GROUND_RULES`, frame by frame.  The gate is not a parameter, so that
-    :func:`scoring_conventions` says what every score was computed with."""
+    """One tracker's ground-plane scores (``GROUND_GATE_M``, sec. 6.2) and its runaway
+    tracks (``FAR_TRACK_M``) under every rule of :data:`GROUND_RULES`, frame by frame.
+    The gates are not parameters, so that :func:`scoring_conventions` says what every
+    score was computed with."""
 
     def __init__(self) -> None:
         self.accumulators = {suffix: GroundPlaneAccumulator(GROUND_GATE_M)
                              for suffix in GROUND_RULES}
+        self.far = {suffix: FarTrackCount(FAR_TRACK_M) for suffix in GROUND_RULES}
 
     def add(self, truth_ids: np.ndarray, truth_xy: np.ndarray,
             reports: dict[str, TrackEstimates],
             scored: Callable[[np.ndarray], np.ndarray] | None = None
             ) -> tuple[np.ndarray, np.ndarray]:
         """Score one frame of ``reports`` (see :func:`ground_tracks`) against the truth
-        (ids, positions (n, 2)); ``scored(xy)``: which tracks count (default all).
-        Returns the reporting rule's scored tracks, what the exports hold."""
+        (ids, positions (n, 2): everyone present); ``scored(xy)``: which tracks count
+        (default all), the same tracks for the runaway count.  Returns the reporting
+        rule's scored tracks, what the exports hold."""
         tracks = {}
         for suffix, rule in GROUND_RULES.items():
             ids, xy = ground_tracks(reports, rule)
@@ -149,18 +152,22 @@ class GroundPlaneScores:
                 keep = scored(xy)
                 ids, xy = ids[keep], xy[keep]
             self.accumulators[suffix].add(truth_ids, truth_xy, ids, xy)
+            self.far[suffix].add(truth_xy, xy)
             tracks[suffix] = ids, xy
         return tracks[""]  # the reporting rule's
 
     def scores(self, key: str) -> dict:
-        """``{key + suffix: score}`` for every rule, in the JSON layout."""
-        return {key + suffix: acc.score().as_dict() for suffix, acc in self.accumulators.items()}
+        """``{key + suffix: score}`` for every rule, in the JSON layout: the MOT scores
+        and the runaway figures (:class:`services.metrics.FarTrackCount`)."""
+        return {key + suffix: acc.score().as_dict() | self.far[suffix].as_dict()
+                for suffix, acc in self.accumulators.items()}
 
 
 def scoring_conventions() -> dict:
-    """What the JSON's scores were computed with: the image-plane IoU, the ground gate
-    and, per ground-plane key, its rule."""
-    return {"image_iou": IMAGE_IOU, "ground_gate_m": GROUND_GATE_M,
+    """What the JSON's scores were computed with: the image-plane IoU, the ground gate,
+    the distance from everyone beyond which a track counts in ``far_fp_fraction`` and,
+    per ground-plane key, its rule."""
+    return {"image_iou": IMAGE_IOU, "ground_gate_m": GROUND_GATE_M, "far_track_m": FAR_TRACK_M,
             "ground_rules": {"ground_plane" + suffix: rule.as_dict()
                              for suffix, rule in GROUND_RULES.items()}}
 

@@ -21,6 +21,9 @@ Conventions:
   image-plane MOTP.
 * ``num_matches`` counts every matched ground-truth/hypothesis pair, identity switches
   included (the CLEAR MOT true positives), so ``num_gt == num_matches + fn``.
+* Runaway tracks (:class:`FarTrackCount`): ``far_fp_fraction`` is the fraction of the
+  reported ground-plane track-frames farther than ``FAR_TRACK_M`` from every person
+  present in the frame (in the evaluation range or not).
 * Degenerate sequences (no ground truth, no hypotheses, no matches) have ratios with a
   zero denominator.  Rather than NaN or infinity we clamp every denominator to at least
   1, as TrackEval does: precision, recall, IDF1 and MOTP become 0, and MOTA becomes
@@ -45,6 +48,10 @@ run's own numbers."""
 GROUND_GATE_M = 1.0
 """The farthest, in metres, a ground-plane track may be from a person and still match:
 the evaluator's and, by default, :func:`score_ground_files`'."""
+FAR_TRACK_M = 2.0
+"""A ground-plane track farther than this, in metres, from every person present in its
+frame is a runaway (see :class:`FarTrackCount`): twice the gate, so a track that merely
+lags or sits between two people near it is not one."""
 
 # Names as motmetrics knows them; num_detections is its count of matches + switches.
 _MM_METRICS = [
@@ -178,6 +185,42 @@ class GroundPlaneAccumulator(_Accumulator):
 
     def _motp_percent(self, mean_distance: float) -> float:
         return 100.0 * (1.0 - mean_distance / self.gate_m)
+
+
+@dataclass
+class FarTrackCount:
+    """Runaway trackers: of a tracker's reported track-frames, how many lie more than
+    ``far_m`` from every person present in their frame.  MOTA's false positives also
+    count a track a few decimetres past the gate; this counts only the ones far from
+    anybody.  With no track-frames the fraction is 0 (the module's clamping rule)."""
+
+    far_m: float = FAR_TRACK_M
+    track_frames: int = 0
+    far_track_frames: int = 0
+
+    def add(self, present_xy: np.ndarray, track_xy: np.ndarray) -> None:
+        """Add one frame: everyone present (m, 2) and the reported tracks (n, 2), metres;
+        with nobody present every track is far."""
+        far = far_from_everyone(present_xy, track_xy, self.far_m)
+        self.track_frames += len(far)
+        self.far_track_frames += int(far.sum())
+
+    def as_dict(self) -> dict:
+        """The JSON's ``far_fp_fraction``, ``far_track_frames`` and ``track_frames``."""
+        return {"far_fp_fraction": self.far_track_frames / max(self.track_frames, 1),
+                "far_track_frames": self.far_track_frames, "track_frames": self.track_frames}
+
+
+def far_from_everyone(present_xy: np.ndarray, track_xy: np.ndarray,
+                      far_m: float = FAR_TRACK_M) -> np.ndarray:
+    """Which tracks (n, 2) lie more than ``far_m`` from every position of ``present_xy``
+    (m, 2); all of them when nobody is present."""
+    present_xy = np.asarray(present_xy, dtype=np.float64).reshape(-1, 2)
+    track_xy = np.asarray(track_xy, dtype=np.float64).reshape(-1, 2)
+    if len(present_xy) == 0:
+        return np.ones(len(track_xy), dtype=bool)
+    distance = np.linalg.norm(track_xy[:, None, :] - present_xy[None, :, :], axis=-1)
+    return distance.min(axis=1) > far_m
 
 
 def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -17,7 +17,7 @@ from camera_agent.manager import CameraTracker, CentralTracker
 from camera_agent.tracks import TrackerConfig
 from drone_agent.viewpoints import DEFAULT_POLICY
 from protocol import decode, encode
-from sim_bridge.site import Site
+from sim_bridge.site import Site, unseen_people
 from sim_bridge.world import World
 
 from .evaluator import Evaluator
@@ -46,11 +46,24 @@ class RunRecord:
     drones: dict = field(default_factory=dict)  # flight figures when drones flew
     classification: dict = field(default_factory=dict)  # TC / P when cameras classified
 
+    def unseen(self) -> dict | None:
+        """On a site that replays a trajectory file, who of the people this run had
+        no static camera could see (:func:`sim_bridge.site.unseen_people`); None on
+        simulated walkers, which walk the site's covered paths."""
+        if self.site.trajectory_path() is None:
+            return None
+        rows = self.truth_rows
+        return unseen_people(self.site, [r[0] for r in rows], [r[1] for r in rows],
+                             [(r[2], r[3]) for r in rows])
+
     def summary(self) -> dict:
         out = {"scene": self.site.name, "mode": self.mode, "seed": self.seed,
                "frames": self.frames, "interrupted": self.interrupted,
                "tracking": self.metrics,
                "timing_ms": self.timing_ms, "messages": self.message_bytes}
+        unseen = self.unseen()
+        if unseen is not None:
+            out["pedestrians"] = {"unseen": unseen}
         if self.drones:
             out["drones"] = self.drones
         if self.classification:

@@ -94,14 +94,19 @@ def run_grid(scenes, modes, seeds, jobs: int = 2, progress=None, drones: int = 0
     return [done[k] for k in sorted(done)], failures
 
 
-#: The tracking columns of a summary row: image-plane median, then ground plane.
-COLUMNS = ("mota", "idf1", "motp", "ground mota", "ground idf1", "ground motp")
+#: The tracking columns of a summary row: image-plane median, then ground plane (the
+#: last: the percentage of its track-frames far from everyone, ``far_fp_fraction``).
+COLUMNS = ("mota", "idf1", "motp", "ground mota", "ground idf1", "ground motp",
+           "ground far tracks %")
 
 
 def _tracking_row(result: dict) -> list[float]:
+    """A run's :data:`COLUMNS`; NaN for the far tracks of a run saved before they were
+    counted."""
     img = result["tracking"]["image_plane"]["median"]
     gnd = result["tracking"]["ground_plane"]
-    return [img["mota"], img["idf1"], img["motp"], gnd["mota"], gnd["idf1"], gnd["motp"]]
+    return [img["mota"], img["idf1"], img["motp"], gnd["mota"], gnd["idf1"], gnd["motp"],
+            100.0 * gnd.get("far_fp_fraction", np.nan)]
 
 
 def spread(values) -> dict:
@@ -160,8 +165,10 @@ def _percent(ours: float, theirs: float) -> float:
 
 
 def _cell(summary_row: dict, i: int) -> str:
-    """'mean (min-max)', or the mean alone for a single run."""
+    """'mean (min-max)', the mean alone for a single run, '-' where a run has no value."""
     mean, lo, hi = summary_row["mean"][i], summary_row["min"][i], summary_row["max"][i]
+    if np.isnan(mean):
+        return "-"
     return f"{mean:.1f}" if summary_row["runs"] == 1 else f"{mean:.1f} ({lo:.1f}-{hi:.1f})"
 
 
@@ -219,10 +226,12 @@ def classification_markdown(summary: dict) -> str:
 
 
 def markdown(summary: dict) -> str:
-    """The tracking table: each cell the mean over seeds and its range."""
+    """The tracking table: each cell the mean over seeds and its range; "far %": the
+    percentage of the ground-plane track-frames far from everyone (runaway trackers)."""
     scenes = _scene_order({k[0] for k in summary})
     lines = ["| sequence | mode | seeds | MOTA | IDF1 | MOTP | ground MOTA | ground IDF1 | "
-             "paper MOTA / IDF1 / MOTP |", "|---|---|---|---|---|---|---|---|---|"]
+             "ground far % | paper MOTA / IDF1 / MOTP |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     labels = list(MODES) + sorted({k[1] for k in summary} - set(MODES))
     for s in scenes:
         for m in labels:
@@ -231,7 +240,7 @@ def markdown(summary: dict) -> str:
             v = summary[(s, m)]
             paper = PAPER_TABLE2.get(s) if m == "collaborative" else None
             ptxt = " / ".join(f"{x:.1f}" for x in paper) if paper else ""
-            cells = " | ".join(_cell(v, i) for i in (0, 1, 2, 3, 4))
+            cells = " | ".join(_cell(v, i) for i in (0, 1, 2, 3, 4, 6))
             lines.append(f"| {s} | {m} | {v['runs']} | {cells} | {ptxt} |")
     return "\n".join(lines)
 

@@ -847,3 +847,31 @@ def coverage(site: Site, spacing: float = 0.5) -> dict[str, Any]:
     return {"at_least_1": float(np.mean(count >= 1)), "at_least_2": float(np.mean(count >= 2)),
             "per_camera": {c.id: float(s.mean()) for c, s in zip(site.cameras, seen)},
             "samples": int(len(points))}
+
+
+def unseen_people(site: Site, frames: np.ndarray, ids: np.ndarray, xy: np.ndarray
+                  ) -> dict[str, Any]:
+    """Who of a run's people no static camera could detect, from its person-frames
+    (``frames``, ``ids`` (n,), ground positions ``xy`` (n, 2)): a recorded trajectory file
+    placed in a site may walk people where no camera looks.
+
+    A person-frame is seen when :func:`camera_sees` holds for a 1.7 m person there in at
+    least one of the site's cameras.  Returns the counts of ``people``, of those never
+    seen (``never_seen``), of ``person_frames`` and of ``unseen_person_frames``, and
+    ``frame_ranges``: ``[first, last]`` of every run of consecutive frames in which
+    somebody present is unseen."""
+    frames = np.asarray(frames, dtype=np.int64).reshape(-1)
+    ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    seen = np.zeros(len(xy), dtype=bool)
+    for camera in site.camera_models().values():
+        seen |= camera_sees(camera, xy, site.sensor)
+    people, person = np.unique(ids, return_inverse=True)
+    ever_seen = np.bincount(person, weights=seen, minlength=len(people)) > 0
+    unseen_frames = np.unique(frames[~seen])
+    breaks = np.flatnonzero(np.diff(unseen_frames) > 1)
+    firsts = np.concatenate([unseen_frames[:1], unseen_frames[breaks + 1]])
+    lasts = np.concatenate([unseen_frames[breaks], unseen_frames[-1:]])
+    return {"people": int(len(people)), "never_seen": int((~ever_seen).sum()),
+            "person_frames": int(len(xy)), "unseen_person_frames": int((~seen).sum()),
+            "frame_ranges": [[int(a), int(b)] for a, b in zip(firsts, lasts)]}

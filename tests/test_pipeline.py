@@ -9,7 +9,7 @@ from camera_agent.manager import TrackEstimates
 from services import evaluator
 from services.evaluator import (RAW_RULE, GroundPlaneScores, GroundRule, ground_tracks,
                                 hypothesis_boxes)
-from services.metrics import GROUND_GATE_M, IMAGE_IOU, GroundPlaneAccumulator
+from services.metrics import FAR_TRACK_M, GROUND_GATE_M, IMAGE_IOU, GroundPlaneAccumulator
 from services.pipeline import run_scene
 from sim_bridge.site import load_site
 
@@ -104,7 +104,7 @@ def test_every_tracker_goes_through_ground_tracks_under_every_rule(monkeypatch, 
     # the JSON says what it was scored with
     tracking = rec.summary()["tracking"]
     assert tracking["scoring"] == {
-        "image_iou": IMAGE_IOU, "ground_gate_m": GROUND_GATE_M,
+        "image_iou": IMAGE_IOU, "ground_gate_m": GROUND_GATE_M, "far_track_m": FAR_TRACK_M,
         "ground_rules": {"ground_plane": {"measured_only": True, "agreement_m": 1.0},
                          "ground_plane_raw": {"measured_only": False, "agreement_m": None}}}
     assert tracking["ground_plane"]["num_frames"] == tracking["ground_plane_raw"]["num_frames"] == 5
