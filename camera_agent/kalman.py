@@ -79,6 +79,21 @@ def information_form(z: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return u, U
 
 
+def measurement_from_information(u: np.ndarray, U: np.ndarray
+                                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eq. (3) undone: the cylinder measurement z (n, 5) and covariance R (n, 5, 5) that
+    a camera's information (u, U) of one frame amounts to (for several measurements of
+    one tracker, their information-weighted mean), and which rows carry any (n,) bool;
+    rows with none get z = 0 and R = I."""
+    U5, u5 = U[:, :5, :5], u[:, :5]
+    informed = np.abs(U5).sum(axis=(1, 2)) > 0
+    R = np.broadcast_to(np.eye(5), U5.shape).copy()
+    R[informed] = np.linalg.inv(U5[informed])
+    z = np.zeros(u5.shape)
+    z[informed] = np.einsum("nij,nj->ni", R[informed], u5[informed])
+    return z, R, informed
+
+
 def sum_information(owners: np.ndarray, u: np.ndarray, U: np.ndarray, count: int
                     ) -> tuple[np.ndarray, np.ndarray]:
     """Eq. (4): y_i = sum_C u_i^C and S_i = sum_C U_i^C.

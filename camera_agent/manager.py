@@ -35,13 +35,19 @@ from protocol import TrackerMessage
 from . import association as lda
 from .calibration import CalibratedCamera
 from .geometry import PinholeCamera
-from .kalman import POSITION, STATE_DIM, VELOCITY, sum_information
-from .measurement import SensorNoise, frame_measurements
+from .kalman import POSITION, STATE_DIM, VELOCITY, measurement_from_information, sum_information
+from .measurement import SensorNoise, frame_measurements, in_clear_view
 from .tracks import Contributions, TrackerConfig, TrackSet
 
 #: Prior covariance of a tracker created from a neighbour's (whose P is not sent,
 #: sec. 4.3): a metre on the ground, the usual person-size spread, unknown velocity.
 NEIGHBOUR_PRIOR_STD = np.array([1.0, 1.0, 0.2, 0.2, 0.3, 1.5, 1.5])
+#: A link passes a consensus id only when its trackers are closer than this fraction
+#: of the distance to the nearest other candidate (see CameraTracker._unambiguous).
+IDENTITY_MARGIN = 0.5
+#: What a link the look-up tables already hold costs per unit of the manager's
+#: distance, against 1 for a new link (see CameraTracker._link_cost).
+LINK_CONTINUITY = 0.5
 
 
 @dataclass(frozen=True)
@@ -89,6 +95,13 @@ def _held(ids: np.ndarray, pool: np.ndarray) -> np.ndarray:
     return (ids[:, None] == pool[None, :]).any(axis=1)
 
 
+def _mask(indices: np.ndarray, n: int) -> np.ndarray:
+    """Boolean mask of length ``n``, True at ``indices``."""
+    mask = np.zeros(n, dtype=bool)
+    mask[indices] = True
+    return mask
+
+
 def _estimates(tracks: TrackSet) -> TrackEstimates:
     idx = tracks.reportable()
     return TrackEstimates(tracks.ids[idx].copy(), tracks.global_ids[idx].copy(),
@@ -127,6 +140,8 @@ class CameraTracker:
         timer.lap("filter", len(self.tracks))
         meas = frame_measurements(camera, boxes, depth, features, self.noise)
         self._own, taken, unmatched = self.tracks.associate(meas)
+        self.tracks.note_view(_mask(self._own.owners, len(self.tracks)),
+                              in_clear_view(camera, self.tracks.x, meas.z))
         timer.lap("association", len(self.tracks))
         born = self.tracks.birth_from(meas, unmatched)
         # Confirmed now rather than at the end of the cycle, so that this frame's
@@ -181,31 +196,59 @@ class CameraTracker:
                           key=lambda m: m.sender)
         self._reannounce_to({m.sender for m in messages})
         lost: list[np.ndarray] = []
+        claims: list[tuple[TrackerMessage, np.ndarray, np.ndarray]] = []
         for msg in messages:
             if len(msg.ids) == 0:
                 continue
             link = self._link(msg, lost)
             keep = np.flatnonzero(link >= 0)
             local = link[keep]
-            contributions = contributions.concat(Contributions(
-                local, msg.info_vectors[keep].astype(float),
-                msg.info_matrices[keep].astype(float)))
+            u_c, U_c = msg.info_vectors[keep].astype(float), msg.info_matrices[keep].astype(float)
+            agree = self._information_agrees(local, u_c, U_c)
+            contributions = contributions.concat(Contributions(local[agree], u_c[agree],
+                                                               U_c[agree]))
             self._share_identity(msg, keep, local)
+            claims.append((msg, keep, local))
             self._learn_appearance(msg, keep, local)
-            linked.append((local, msg.predictions[keep].astype(float), msg.misses[keep]))
+            linked.append((local, agree, msg.predictions[keep].astype(float), msg.misses[keep]))
+        self._agree_on_ids(claims)
         timer.lap("manager", len(t))
         disagreement = np.zeros((len(t), STATE_DIM))
-        for local, x_c, _ in linked:
-            np.add.at(disagreement, local, x_c - t.x[local])
+        for local, agree, x_c, _ in linked:
+            np.add.at(disagreement, local[agree], x_c[agree] - t.x[local[agree]])
         t.update(contributions, disagreement)
         timer.lap("filter", len(t))
         # A tracker stays alive while any neighbour still measures the person: the
         # support travels hop by hop along the graph.
-        for local, _, misses in linked:
+        for local, _, _, misses in linked:
             np.minimum.at(t.misses, local, misses)
         t.lifecycle(_held(t.ids, np.concatenate(lost)) if lost else None)
         self._own = Contributions.empty()
         timer.lap("manager", len(t))
+
+    def _information_agrees(self, local: np.ndarray, u: np.ndarray, U: np.ndarray
+                            ) -> np.ndarray:
+        """Which of a neighbour's contributions (eq. 3) to our linked trackers ``local``
+        pass the gate our own detections pass (eq. 6: ``lda_gate`` standard deviations
+        of P + R); contributions without information (the neighbour did not measure
+        the person) pass, their consensus term being all they bring.
+
+        A link is made on predictions alone (sec. 4.3) and in a crowd it can join our
+        tracker of one person to the neighbour's of the person beside them; fusing that
+        neighbour's detection with full weight would pull ours onto the wrong person,
+        and our next association with it.  The neighbour's information is its detection
+        with the detection's own covariance, so it can be checked as ours are: a
+        contribution that fails is left out of this frame's update (eq. 4) and
+        consensus (eq. 5), and the link stands for the ids."""
+        z, R, informed = measurement_from_information(u, U)
+        agree = np.ones(len(local), dtype=bool)
+        if informed.any():
+            k = local[informed]
+            diff = z[informed, :2] - self.tracks.x[k][:, POSITION]
+            cov = self.tracks.P[k][:, :2, :2] + R[informed, :2, :2]
+            d2 = np.einsum("ni,ni->n", diff, np.linalg.solve(cov, diff[..., None])[..., 0])
+            agree[informed] = d2 < self.config.lda_gate ** 2
+        return agree
 
     def _reannounce_to(self, senders: set[str]) -> None:
         """Appearance is sent once per tracker (sec. 4.3), which assumes fixed
@@ -229,48 +272,65 @@ class CameraTracker:
         t, cfg, me, sender = self.tracks, self.config, self.camera_id, msg.sender
         n_c = len(msg.ids)
         link = np.full(n_c, -1)
-        position = {int(i): k for k, i in enumerate(msg.ids)}
-        taken: set[int] = set()
-        # 1. Look-up tables: ours naming their tracker, or theirs naming ours.
-        local_of = {int(i): k for k, i in enumerate(t.ids)}
-        for k, lut in enumerate(t.lookup):
-            j = position.get(lut.get(sender, -1))
-            if j is not None and link[j] < 0:
-                link[j] = k
-                taken.add(k)
-        for j, nid in enumerate(msg.ids):
-            k = local_of.get(msg.lookup.get(int(nid), {}).get(me, -1))
-            if link[j] < 0 and k is not None and k not in taken:
-                link[j] = k
-                taken.add(k)
         x_c = msg.predictions.astype(float)
-        linked = np.flatnonzero(link >= 0)
-        far = np.diagonal(self._state_distance(t.x[link[linked]], x_c[linked])) > cfg.link_break_m
-        for j in linked[far]:
-            t.lookup[link[j]].pop(sender, None)
-            taken.discard(int(link[j]))
-            link[j] = -1
-        # 2. Distance gate (position and velocity) and appearance, Hungarian, for the rest.
-        free_c = np.flatnonzero(link < 0)
-        free = np.ones(len(t), dtype=bool)
-        free[list(taken)] = False
-        free_l = np.flatnonzero(free)
-        if len(free_c) and len(free_l):
-            dist = self._state_distance(t.x[free_l], x_c[free_c])
-            s_d = lda.geometric_similarity(dist, cfg.dtm_gate_m, cfg.dtm_gate_m)
-            s_a, seen = self._neighbour_appearance(msg, free_c, free_l)
-            cost = lda.association_cost(s_d, s_a, dist < cfg.dtm_gate_m,
-                                        cfg.dtm_appearance_gate + 1e-9, seen)
-            r, c = lda.assign(cost)
-            link[free_c[c]] = free_l[r]
+        if len(t):
+            r, c = lda.assign(self._link_cost(msg, x_c))
+            link[c] = r
+            # an entry naming a tracker the sender still has that the assignment gave
+            # to another of ours is stale (linked ones are rewritten by _share_identity)
+            present = {int(i) for i in msg.ids}
+            for k in np.setdiff1d(np.arange(len(t)), r):
+                if t.lookup[k].get(sender) in present:
+                    del t.lookup[k][sender]
         lost.append(self._release_stale_ids(msg, link))
-        # 3. Births from neighbours' confirmed trackers that match none of ours.
+        # Births from neighbours' confirmed trackers that match none of ours.
         speed = np.linalg.norm(x_c[:, 5:7], axis=1)
+        clear = np.ones(n_c, dtype=bool)
+        if len(t):
+            clear = lda.euclidean_xy(x_c[:, POSITION], t.x[:, POSITION]).min(axis=1) \
+                > cfg.neighbour_birth_clearance_m
         born = np.flatnonzero((link < 0) & msg.confirmed & (speed <= cfg.max_speed)
-                              & (msg.misses <= cfg.neighbour_birth_misses))
+                              & (msg.misses <= cfg.neighbour_birth_misses) & clear)
         if len(born):
             link[born] = self._birth_from_neighbour(msg, born)
         return link
+
+    def _link_cost(self, msg: TrackerMessage, x_c: np.ndarray) -> np.ndarray:
+        """The manager's cost (n local, m neighbour's trackers) for one assignment of
+        all pairs (sec. 4.3).
+
+        Pairs the look-up tables link (ours naming their tracker, or theirs naming
+        ours) stay linkable out to ``link_break_m`` / ``link_break_sigma`` and cost
+        ``LINK_CONTINUITY`` of their distance, appearance aside: a link once made is
+        kept while it is as good as the alternatives, so ids do not flicker.  Every
+        other pair is gated by ``dtm_gate_m`` / ``dtm_gate_sigma`` and costs eq. (6)
+        times eq. (9), as a new link does.  Taking the tables as candidates rather than
+        as facts is what lets a crowd recover from a wrong link: in a group the wrong
+        person's tracker stays within any break distance for as long as they walk
+        together, while one assignment over all pairs gives the neighbour's tracker to
+        the one of ours that is nearest, and the stale entry is dropped."""
+        t, cfg, me, sender = self.tracks, self.config, self.camera_id, msg.sender
+        n, m = len(t), len(msg.ids)
+        everyone = np.arange(n)
+        position = {int(i): j for j, i in enumerate(msg.ids)}
+        local_of = {int(i): k for k, i in enumerate(t.ids)}
+        known = np.zeros((n, m), dtype=bool)
+        for k, lut in enumerate(t.lookup):
+            j = position.get(lut.get(sender, -1))
+            if j is not None:
+                known[k, j] = True
+        for j, nid in enumerate(msg.ids):
+            k = local_of.get(msg.lookup.get(int(nid), {}).get(me, -1))
+            if k is not None:
+                known[k, j] = True
+        dist = self._state_distance(everyone, x_c, cfg.dtm_gate_sigma)
+        s_d = lda.geometric_similarity(dist, cfg.dtm_gate_m, cfg.dtm_gate_m)
+        s_a, seen = self._neighbour_appearance(msg, np.arange(m), everyone)
+        cost = lda.association_cost(s_d, s_a, dist < cfg.dtm_gate_m,
+                                    cfg.dtm_appearance_gate + 1e-9, seen)
+        kept = self._state_distance(everyone, x_c, cfg.link_break_sigma)
+        keep_ok = known & (kept <= cfg.link_break_m)
+        return np.where(keep_ok, LINK_CONTINUITY * kept / cfg.dtm_gate_m, cost)
 
     def _release_stale_ids(self, msg: TrackerMessage, link: np.ndarray) -> np.ndarray:
         """A local tracker that holds the consensus id of a neighbour's tracker but is
@@ -288,21 +348,41 @@ class CameraTracker:
             return np.zeros(0, dtype=np.int64)
         j, s = np.nonzero(msg.global_ids[:, None] == t.global_ids[None, :])
         stale = ((link[j] != s) & (t.misses[s] > msg.misses[j])
-                 & (np.diagonal(self._state_distance(t.x[s], msg.predictions[j].astype(float)))
+                 & (np.diagonal(self._state_distance(s, msg.predictions[j].astype(float),
+                                                     self.config.link_break_sigma))
                     > self.config.link_break_m))
         s = np.unique(s[stale])
         t.global_ids[s] = t.fresh_global_ids(len(s))
         t.births[s] = t.frame
         return t.ids[s].copy()
 
-    def _state_distance(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """The manager's Euclidean distance (sec. 4.3), in metres, between trackers
-        (n, 7) and (m, 7): ground position plus velocity times ``dtm_velocity_s``.
-        People crossing each other are close in position but not in velocity; without
-        the velocity term their trackers get linked (and their ids merged) as they pass."""
+    def _state_distance(self, local: np.ndarray, b: np.ndarray, sigma_gate: float
+                        ) -> np.ndarray:
+        """The manager's Euclidean distance (sec. 4.3), in metres, between our trackers
+        ``local`` (n indices) and a neighbour's states (m, 7): ground position plus
+        velocity times ``dtm_velocity_s``; infinite where the pair differs by more than
+        ``sigma_gate`` standard deviations.
+
+        The velocity term: people crossing each other are close in position but not in
+        velocity; without it their trackers get linked (and their ids merged) as they
+        pass.  The statistical bound: a metric gate is as wide in a dense crowd, where
+        the next person stands 0.4-0.9 m away, as in an open street, and there it links
+        trackers of neighbouring people.  The neighbour's covariance is not sent
+        (sec. 4.3), so the difference is taken to have twice ours (position and
+        velocity, 4 dof): its trackers fused much of the same information, so this
+        over-states the spread and the gate errs wide.  A copy of a neighbour's tracker
+        has the wide prior ``NEIGHBOUR_PRIOR_STD`` and is gated by the metres alone."""
+        t = self.tracks
+        a = t.x[local]
         pos = lda.euclidean_xy(a[:, POSITION], b[:, POSITION])
         vel = lda.euclidean_xy(a[:, VELOCITY], b[:, VELOCITY])
-        return np.hypot(pos, self.config.dtm_velocity_s * vel)
+        metric = np.hypot(pos, self.config.dtm_velocity_s * vel)
+        block = [0, 1, 5, 6]  # POSITION and VELOCITY
+        S = 2.0 * t.P[np.ix_(local, block, block)] if len(local) else np.zeros((0, 4, 4))
+        diff = b[None, :, block] - a[:, None, block]
+        sol = np.linalg.solve(S[:, None], diff[..., None])[..., 0]
+        sigmas = np.sqrt(np.maximum(np.einsum("nmi,nmi->nm", diff, sol), 0.0))
+        return np.where(sigmas <= sigma_gate, metric, np.inf)
 
     def _neighbour_appearance(self, msg: TrackerMessage, cols: np.ndarray,
                               rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -369,11 +449,10 @@ class CameraTracker:
 
     def _share_identity(self, msg: TrackerMessage, keep: np.ndarray, local: np.ndarray
                         ) -> None:
-        """Look-up tables and consensus ids of linked pairs (sec. 4.3): record the
-        neighbour's id, learn its table, and keep the earliest-born global id, so that
-        ids agree once messages have traversed the graph."""
+        """Look-up tables of linked pairs (sec. 4.3): record the neighbour's id and
+        learn its table; the ids are agreed once every message is in
+        (:meth:`_agree_on_ids`)."""
         t, sender = self.tracks, msg.sender
-        their_gid, their_birth = msg.global_ids[keep], msg.births[keep]
         for k, nid in zip(local, msg.ids[keep]):
             lut = t.lookup[k]
             lut[sender] = int(nid)
@@ -382,14 +461,58 @@ class CameraTracker:
                     lut.setdefault(cam, lid)
                 else:
                     self._take_back(k, lid)
-        older = (their_birth < t.births[local]) | (
-            (their_birth == t.births[local]) & (their_gid < t.global_ids[local]))
-        # Two trackers of one camera are two people: an id another local tracker holds
-        # came through a wrong link (people crossing) and must not spread further.
-        older &= ~_held(their_gid, t.global_ids)
-        t.global_ids[local[older]] = their_gid[older]
-        t.births[local[older]] = their_birth[older]
         t.confirmed[local] = True
+
+    def _agree_on_ids(self, claims: list[tuple[TrackerMessage, np.ndarray, np.ndarray]]
+                      ) -> None:
+        """Consensus ids of this frame's linked pairs (sec. 4.3; ``claims``: each
+        message with its linked trackers ``keep`` and our ``local`` ones): keep the
+        earliest-born global id, so that ids agree once messages have traversed the
+        graph.  Two trackers of one camera are two people, so an id another local
+        tracker holds is not taken: it came through a wrong link and must not spread.
+        A tracker whose id a neighbour's linked tracker already shares (its id is
+        established) takes another only through an unambiguous link
+        (:meth:`_unambiguous`): in a crowd the oldest ids would otherwise travel from
+        person to person through the links that join neighbouring people."""
+        t = self.tracks
+        established = np.zeros(len(t), dtype=bool)
+        for msg, keep, local in claims:
+            established[local[msg.global_ids[keep] == t.global_ids[local]]] = True
+        for msg, keep, local in claims:
+            their_gid, their_birth = msg.global_ids[keep], msg.births[keep]
+            older = (their_birth < t.births[local]) | (
+                (their_birth == t.births[local]) & (their_gid < t.global_ids[local]))
+            older &= ~_held(their_gid, t.global_ids)
+            older &= self._unambiguous(msg, keep, local) | ~established[local]
+            t.global_ids[local[older]] = their_gid[older]
+            t.births[local[older]] = their_birth[older]
+
+    def _unambiguous(self, msg: TrackerMessage, keep: np.ndarray, local: np.ndarray
+                     ) -> np.ndarray:
+        """Which linked pairs (the neighbour's trackers ``keep``, ours ``local``) are
+        unambiguous enough to pass a consensus id: each is the other's nearest by a
+        clear margin, closer than ``IDENTITY_MARGIN`` times the distance from either to
+        the runner-up on the other side.
+
+        In a crowd the next person stands 0.4-0.9 m away, as close as two cameras'
+        trackers of one person often are, and a link between neighbouring people's
+        trackers is made as easily as a right one.  Information fused through such a
+        link is checked (:meth:`_information_agrees`) and the link is revised by the
+        next assignment, but an id passed through it stays: the wrong person carries
+        it at the neighbour, the id can no longer reach its own person there (an id
+        is held once per camera), and both people are reported twice.  So ids pass
+        only where geometry leaves no doubt; an ambiguous pair keeps its ids until the
+        people move apart or another link carries the id."""
+        t = self.tracks
+        mine, theirs = t.x[:, POSITION], msg.predictions[:, POSITION].astype(float)
+        pair = np.linalg.norm(mine[local] - theirs[keep], axis=1)
+        to_mine = lda.euclidean_xy(theirs[keep], mine)        # (k, n)
+        to_mine[np.arange(len(keep)), local] = np.inf
+        to_theirs = lda.euclidean_xy(mine[local], theirs)     # (k, m)
+        to_theirs[np.arange(len(keep)), keep] = np.inf
+        runner_up = np.minimum(to_mine.min(axis=1, initial=np.inf),
+                               to_theirs.min(axis=1, initial=np.inf))
+        return pair < IDENTITY_MARGIN * runner_up
 
     def _take_back(self, k: int, earlier: int) -> None:
         """Tracker ``k`` is linked to a neighbour's whose look-up table names
@@ -439,12 +562,17 @@ class CentralTracker:
         t.predict(frame, time)
         timer.lap("filter", len(t))
         contributions = Contributions.empty()
+        clear = np.zeros(len(t), dtype=bool)
         for camera_id, (camera, boxes, depth, features) in observations.items():
             noise = self.camera_noise.get(camera_id, self.noise)
             meas = frame_measurements(camera, boxes, depth, features, noise)
             own, _, unmatched = t.associate(meas)
             contributions = contributions.concat(own)
+            # a clear view counts for the trackers there before this camera's births
+            clear[:len(t)] |= in_clear_view(camera, t.x, meas.z)[:len(clear)]
             t.birth_from(meas, unmatched)
+            clear = np.concatenate([clear, np.zeros(len(t) - len(clear), dtype=bool)])
+        t.note_view(_mask(contributions.owners, len(t)), clear)
         timer.lap("association", len(t))
         t.update(contributions)
         timer.lap("filter", len(t))

@@ -38,6 +38,11 @@ FOOT_POINT_STD_M = 0.08
 #: bottom is the border, not the feet, and the ground under it is not where the person
 #: stands (metres off for people near the camera).
 BORDER_PX = 1.0
+#: A person whose box would be shorter than this (pixels) may be missed for its size
+#: alone: person detectors lose people under 30-50 px, so a miss there says nothing of
+#: whether they are there (:func:`in_clear_view`).  About 30 m away for a 90-degree,
+#: 1440-pixel camera.
+CLEAR_VIEW_PX = 40.0
 #: Floor (m^2) of the width and height variances, so that R stays invertible.
 SIZE_VAR_FLOOR = 1e-4
 
@@ -262,8 +267,9 @@ def boxes_unoccluded(boxes: np.ndarray, depth: np.ndarray) -> np.ndarray:
 def in_clear_view(camera, cylinders: np.ndarray, others: np.ndarray | None = None
                   ) -> np.ndarray:
     """Whether a camera would see each person of ``cylinders`` (n, >=5: x, y, z, w, h)
-    whole: in front of it, the box inside the image, and no nearer person's box of
-    ``cylinders`` or of ``others`` (m, >=5, e.g. this frame's measurements) over it.
+    whole: in front of it, the box inside the image and at least ``CLEAR_VIEW_PX`` tall,
+    and no nearer person's box of ``cylinders`` or of ``others`` (m, >=5, e.g. this
+    frame's measurements) over it.
 
     A tracker in clear view that got no detection is evidence that its person is not
     where it thinks (sec. 4.2 has only misses; a miss behind someone says nothing, a
@@ -276,9 +282,11 @@ def in_clear_view(camera, cylinders: np.ndarray, others: np.ndarray | None = Non
     if n == 0:
         return np.zeros(0, dtype=bool)
     boxes, depth = camera.cylinder_boxes(cyl[:, :3], cyl[:, 3], cyl[:, 4])
-    inside = (np.isfinite(boxes).all(axis=1) & (depth > 0)
-              & (boxes[:, 0] >= 0) & (boxes[:, 1] >= 0)
-              & (boxes[:, 2] <= camera.width) & (boxes[:, 3] <= camera.height))
+    with np.errstate(invalid="ignore"):
+        inside = (np.isfinite(boxes).all(axis=1) & (depth > 0)
+                  & (boxes[:, 0] >= 0) & (boxes[:, 1] >= 0)
+                  & (boxes[:, 2] <= camera.width) & (boxes[:, 3] <= camera.height)
+                  & (boxes[:, 3] - boxes[:, 1] >= CLEAR_VIEW_PX))
     clear = np.zeros(len(cyl), dtype=bool)
     where = np.flatnonzero(inside)
     clear[where] = boxes_unoccluded(boxes[where], depth[where])

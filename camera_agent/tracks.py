@@ -35,6 +35,18 @@ class TrackerConfig:
     metric cap keeps them.  Deaths after 30 frames rather than the predecessor's 15:
     groups of walkers hide a person from every camera for several seconds, and the
     appearance gate keeps a long-lost tracker from taking someone else on its return.
+
+    Crowds (the plaza sequences, where the next person stands 0.4-0.9 m away) added
+    four rules, each with its reason where it acts: a tracker missed in clear view is
+    not reported (``report_clear_misses``, :meth:`TrackSet.reportable`); a neighbour's
+    tracker within ``neighbour_birth_clearance_m`` of one of ours is not copied (it is
+    the neighbour's second tracker of someone we track, and copying it would pass the
+    duplicate round the graph); the manager's gate is also statistical
+    (``dtm_gate_sigma``, ``link_break_sigma``: :meth:`CameraTracker._state_distance`);
+    and ids pass only through unambiguous links once established
+    (:meth:`CameraTracker._agree_on_ids`).  Their values were chosen on the development
+    runs (plaza-50 seed 0, plaza-students01 seed 0 over its first 150 frames) and the
+    README reports other seeds.
     """
 
     lda_gate: float = 5.0             # tau_dLDA, Mahalanobis distance in std units
@@ -46,17 +58,21 @@ class TrackerConfig:
     dtm_velocity_s: float = 1.0       # velocity weight of the manager's distance (s)
     dtm_appearance_gate: float = 1.0  # appearance gate of the manager (paper)
     link_break_m: float = 3.0         # a look-up link whose trackers drift apart is dropped
+    dtm_gate_sigma: float = 5.0       # ... and in std units of their difference (4 dof)
+    link_break_sigma: float = 8.0     # (see CameraTracker._state_distance)
     gallery_budget: int = 10          # paper
     gallery_every: int = 2            # a new gallery feature every N associations
     confirm_hits: int = 2             # births after 2 detections (predecessor code)
     tentative_max_misses: int = 0     # a tentative tracker missed once is dropped
     max_misses: int = 30              # deaths after 30 frames (7.5 s) without information
     report_max_misses: int = 8        # trackers coasting longer are not reported
+    report_clear_misses: int = 2      # ... nor those missed this often in clear view
     accel_std: float = 1.0            # m/s^2, pedestrians turning and avoiding
     shape_std: float = 0.01           # m per frame on z, w, h
     init_velocity_std: float = 1.5    # m/s, a new tracker's velocity is unknown
     max_speed: float = 3.0            # m/s; a neighbour's tracker this fast is not copied
     neighbour_birth_misses: int = 1   # a neighbour's tracker must be this fresh to copy
+    neighbour_birth_clearance_m: float = 1.0  # ... and this far from all of ours
     merge_gate: float = 2.0           # confirmed trackers closer than this (Mahalanobis,
     merge_velocity: float = 1.0       # std units), moving alike (m/s) and looking alike
     merge_appearance: float = 0.4     # (gallery cosine distance) are one person
@@ -135,6 +151,9 @@ class TrackSet:
     misses: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     confirmed: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     last_frame: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    #: frames in a row the camera had the tracker in clear view and no detection for it
+    #: (:func:`camera_agent.measurement.in_clear_view`; not counted while hidden)
+    clear_misses: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     gallery: np.ndarray | None = None        # (n, B, D) float32
     gallery_valid: np.ndarray | None = None  # (n, B) bool
     gallery_scores: np.ndarray | None = None  # (n, B)
@@ -161,7 +180,7 @@ class TrackSet:
         return len(self.ids)
 
     _PER_TRACK = ("ids", "global_ids", "births", "x", "P", "hits", "misses", "confirmed",
-                  "last_frame", "gallery", "gallery_valid", "gallery_scores",
+                  "last_frame", "clear_misses", "gallery", "gallery_valid", "gallery_scores",
                   "gallery_assoc", "gallery_own", "appearance_sent")
 
     # -- membership ------------------------------------------------------------------
@@ -194,6 +213,7 @@ class TrackSet:
             "hits": np.ones(n, dtype=np.int64), "misses": np.zeros(n, dtype=np.int64),
             "confirmed": np.full(n, confirmed),
             "last_frame": np.full(n, self.frame if detected else -1, dtype=np.int64),
+            "clear_misses": np.zeros(n, dtype=np.int64),
             "gallery": np.zeros((n, B, D), np.float32) if gallery is None else gallery,
             "gallery_valid": np.zeros((n, B), bool) if gallery_valid is None else gallery_valid,
             "gallery_scores": np.zeros((n, B)),
@@ -440,9 +460,17 @@ class TrackSet:
                                  np.ones((1, int(vb.sum())), bool))
         return float(d.min()) < self.config.merge_appearance
 
+    def note_view(self, matched: np.ndarray, clear: np.ndarray) -> None:
+        """After a frame's association: trackers ``matched`` (mask) by a detection start
+        over, the others in ``clear`` view (mask) count one more clear miss."""
+        self.clear_misses = np.where(matched, 0, self.clear_misses + clear)
+
     def reportable(self) -> np.ndarray:
         """Indices of the trackers a camera reports as its output: confirmed, within
-        the report window, and, if confirmed on one detection alone (``confirm_hits``
+        the report window, not missed ``report_clear_misses`` frames running where the
+        camera would have seen the person whole (the person has gone: reporting the
+        tracker as it coasts on would show a person walking off where nobody is), and,
+        if confirmed on one detection alone (``confirm_hits``
         1: one hit, no neighbour's tracker linked), only in the frame of it.  Coasting,
         such a tracker is one unconfirmed sighting, and a false detection would be
         reported twice."""
@@ -450,7 +478,7 @@ class TrackSet:
         lone = (self.hits == 1) & (self.last_frame >= 0) & (self.misses > 0)
         lone[lone] = [len(self.lookup[k]) == 1 for k in np.flatnonzero(lone)]
         return np.flatnonzero(self.confirmed & (self.misses <= self.config.report_max_misses)
-                              & ~lone)
+                              & (self.clear_misses < self.config.report_clear_misses) & ~lone)
 
     def measured_recently(self, idx: np.ndarray) -> np.ndarray:
         """Whether this camera's own detections updated each of trackers ``idx`` within

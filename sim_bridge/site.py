@@ -38,9 +38,11 @@ SCENES_DIR = Path(__file__).with_name("scenes")
 BASE_SITES = ("street", "font", "plaza")
 SEQUENCES = ("street-sparse", "street-medium", "street-busy", "street-crowd",
              "font-sparse", "font-medium", "font-busy", "street-busy-mismatched")
-#: Crowds on the plaza (beyond the paper): a recorded one and simulated ones, each also
-#: with monocular cameras; two with a complete graph instead of the ring.
-PLAZA_SEQUENCES = ("plaza-students01", "plaza-20", "plaza-50", "plaza-100",
+#: Crowds on the plaza (beyond the paper): a recorded one (also with a clean detector)
+#: and simulated ones, each also with monocular cameras; two with a complete graph
+#: instead of the ring.
+PLAZA_SEQUENCES = ("plaza-students01", "plaza-students01-clean", "plaza-20", "plaza-50",
+                   "plaza-100",
                    "plaza-students01-monocular", "plaza-20-monocular",
                    "plaza-50-monocular", "plaza-100-monocular",
                    "plaza-students01-complete", "plaza-50-complete")

@@ -43,3 +43,17 @@ def shared(relative: str) -> Path:
     if not path.exists():
         missing(f"shared data {path}", "set OMMATIDIA_DATA to a data folder that has it")
     return path
+
+
+#: The built-in sequences that replay a recording from the shared data, and which.
+RECORDED_BUILTINS = {"plaza-students01": "trajectories/students01/obsmat.txt"}
+
+
+def builtin_site(name: str):
+    """``load_site(name)``, first checking (:func:`shared`) the shared data a built-in
+    that replays a recording needs (``plaza-students01`` and its variants)."""
+    from sim_bridge.site import load_site
+    for prefix, relative in RECORDED_BUILTINS.items():
+        if name.startswith(prefix):
+            shared(relative)
+    return load_site(name)

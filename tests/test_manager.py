@@ -186,13 +186,16 @@ def test_a_copy_without_gallery_claims_only_near_detections():
 
 
 def _two_looks(gate, strip_galleries=False):
-    """a sees person 7, b person 8 walking 1 m beside (inside the manager's 2 m gate),
+    """a sees person 7, b person 8 walking 1.5 m beside (inside the manager's 2 m gate,
+    outside the 1 m within which a neighbour's tracker is not copied),
     one camera each, for the two frames that confirm and first announce their trackers:
     whether a linked b's tracker to its own (the look-up table) and a's consensus ids."""
     cams = {"a": camera(0, 0, 0), "b": camera(0, 0, 0)}
-    trackers = make(cams, dtm_appearance_gate=gate)
+    # the statistical gate alone keeps these apart (test below); off, so that
+    # appearance has the say
+    trackers = make(cams, dtm_appearance_gate=gate, dtm_gate_sigma=1e9)
     for k in range(2):
-        for c, person, y in (("a", 7, 1.0), ("b", 8, 2.0)):
+        for c, person, y in (("a", 7, 1.0), ("b", 8, 2.5)):
             seen = detections(cams[c], ([person], walk([15, y], [0.5, 0], k)[None]))
             trackers[c].observe(k, k * DT, cams[c], *seen)
         msg = decode(encode(trackers["b"].outgoing()))
@@ -272,30 +275,57 @@ def test_single_false_detection_never_becomes_a_reported_track():
         assert len(trackers["a"].estimates().ids) == 0
 
 
-def test_lost_track_is_reported_while_coasting_then_deleted():
-    cfg = TrackerConfig()
+def _reported_after_losing(hidden: bool, **config):
+    """A person seen for frames 0-5 then lost, 20 m in front of the camera: either gone
+    from an open view, or hidden (the camera's view of them blocked by someone nearer,
+    whose own tracker is there all along).  Returns the lost person's reported frames
+    since they were last seen and whether their tracker died in the end."""
+    cfg = TrackerConfig(**config)
     cams = {"a": camera(0, 0, 0)}
-    trackers = make(cams)
-    last_seen = 5
+    trackers = make(cams, **config)
+    last_seen, reported = 5, []
     for k in range(last_seen + cfg.max_misses + 2):
-        xy = walk([20, 0], [0.4, 0], k)[None] if k <= last_seen else np.zeros((0, 2))
-        step(trackers, cams, {}, ([1] * len(xy), xy, {"a"}), k)
+        person = walk([20, 0], [0.4, 0], k)
+        ids, xy = ([1], person[None]) if k <= last_seen else ([], np.zeros((0, 2)))
+        if hidden:  # someone standing between the camera and the person
+            ids, xy = ids + [2], np.vstack([xy, [[18.5, 0.0]]])
+        step(trackers, cams, {}, (ids, xy, {"a"}), k)
         est = trackers["a"].estimates()
-        missed = k - last_seen
-        if k < cfg.confirm_hits - 1:
-            assert len(est.ids) == 0, k  # tentative
-        elif missed <= cfg.report_max_misses:
-            assert len(est.ids) == 1, k
-        else:
-            assert len(est.ids) == 0, k
-    assert len(trackers["a"].tracks) == 0
+        lost = np.linalg.norm(est.x[:, :2] - person, axis=1) < 0.75
+        if k > last_seen and lost.any():
+            reported.append(k - last_seen)
+    left = trackers["a"].tracks
+    gone = not (np.linalg.norm(left.x[:, :2] - person, axis=1) < 0.75).any()
+    return reported, gone
+
+
+def test_a_hidden_person_is_reported_while_coasting_then_deleted():
+    cfg = TrackerConfig()
+    reported, gone = _reported_after_losing(hidden=True)
+    assert reported == list(range(1, cfg.report_max_misses + 1))
+    assert gone
+
+
+def test_a_person_gone_from_an_open_view_stops_being_reported():
+    """The camera sees where its tracker puts the person, unobstructed, and detects
+    nobody there: after ``report_clear_misses`` such frames the tracker is no longer
+    reported (it would walk on, on the last velocity, where nobody is), though it lives
+    on until ``max_misses`` in case the person turns up; without the rule it is
+    reported through the whole report window."""
+    cfg = TrackerConfig()
+    reported, gone = _reported_after_losing(hidden=False)
+    assert reported == list(range(1, cfg.report_clear_misses))
+    assert gone
+    reported, _ = _reported_after_losing(hidden=False, report_clear_misses=10 ** 6)
+    assert reported == list(range(1, cfg.report_max_misses + 1))
 
 
 def test_a_tracker_on_one_detection_is_reported_only_in_its_frame_unless_linked():
     # confirm_hits 1: a lone detection is reported at once, but not while it coasts;
     # a second detection makes it a track that is reported through the window
     cams = {"a": camera(0, 0, 0)}
-    trackers = make(cams, confirm_hits=1, report_max_misses=2)
+    # the person is missed in open view: the clear-view rule (test above) is off here
+    trackers = make(cams, confirm_hits=1, report_max_misses=2, report_clear_misses=10 ** 6)
     seen_at = {0, 4, 5}
     reported = []
     for k in range(9):
@@ -305,7 +335,7 @@ def test_a_tracker_on_one_detection_is_reported_only_in_its_frame_unless_linked(
     assert reported == [1, 0, 0, 0, 1, 1, 1, 1, 0]
     # two cameras' first detections, linked: two sightings, reported while coasting
     cams = {"a": camera(0, 0, 0), "b": camera(40, 0, np.pi)}
-    trackers = make(cams, confirm_hits=1, report_max_misses=2)
+    trackers = make(cams, confirm_hits=1, report_max_misses=2, report_clear_misses=10 ** 6)
     graph = {"a": ["b"], "b": ["a"]}
     reported = []
     for k in range(4):

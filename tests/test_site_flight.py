@@ -5,6 +5,7 @@ from pathlib import Path
 import pytest
 
 from sim_bridge.site import EstimateModel, FlightModel, GeoOrigin, SiteError, builtin_sites, load_site
+from shared_data import builtin_site
 from site_files import assert_site_error, street_variant
 
 
@@ -13,8 +14,8 @@ def write(tmp_path: Path, text: str) -> Path:
 
 
 def test_builtin_sites_fly_with_the_defaults():
-    for name in builtin_sites() + ["street", "font"]:
-        assert load_site(name).flight == FlightModel()
+    for name in builtin_sites() + ["street", "font", "plaza"]:
+        assert builtin_site(name).flight == FlightModel()
     flight = FlightModel()
     assert (flight.autopilot, flight.physics_hz, flight.max_speed_m_s, flight.max_accel_m_s2,
             flight.max_yaw_rate_deg_s) == ("ardupilot", 100.0, 5.0, 4.0, 90.0)
