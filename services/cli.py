@@ -412,8 +412,12 @@ def cmd_report(args: argparse.Namespace) -> int:
     if bad:  # the learned policy runs the shipped weights
         raise PolicyError(f"--policy: {', '.join(bad)} is not a policy "
                           f"(choose from {', '.join(POLICIES)})")
+    modes = args.modes.split(",")
+    if bad := [m for m in modes if m not in MODES]:
+        raise ReportError(f"--modes: {', '.join(bad)} is not a mode "
+                          f"(choose from {', '.join(MODES)})")
     text, ok = main_report(args.seeds, args.jobs, args.json, scenes, args.drones, policies,
-                           args.static_baseline)
+                           args.static_baseline, modes)
     print(text)
     return 0 if ok else 1
 
@@ -835,6 +839,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "the development seeds, 5-9 held out")
     rep.add_argument("--jobs", type=_positive, default=2)
     rep.add_argument("--scenes", help="comma-separated scene names (default: the six)")
+    rep.add_argument("--modes", default=",".join(MODES), metavar="M[,M...]",
+                     help=f"the tracking modes to run (default: {','.join(MODES)})")
     rep.add_argument("--json", metavar="PATH", help="write every run's metrics as JSON")
     rep.add_argument("--tables-from", metavar="PATH[,PATH...]",
                      help="run nothing: print the tables of the runs saved by earlier "

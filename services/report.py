@@ -278,9 +278,10 @@ def ratios_markdown(ratios: dict) -> str:
 
 def main_report(seeds=DEFAULT_SEEDS, jobs: int = 2, json_path: str | None = None,
                 scenes=SEQUENCES, drones: int = 0, policies=(DEFAULT_POLICY,),
-                static_baseline: bool = False) -> tuple[str, bool]:
+                static_baseline: bool = False, modes=MODES) -> tuple[str, bool]:
     """The results tables (tracking, collaborative against centralized on the ground,
-    classification; the failed runs, if any) and whether every run succeeded."""
+    classification; the failed runs, if any) and whether every run succeeded; ``modes``:
+    the tracking modes to run (the drone and baseline rows are collaborative)."""
     from .cli import Progress
 
     def save(results: list[dict]) -> None:
@@ -292,7 +293,7 @@ def main_report(seeds=DEFAULT_SEEDS, jobs: int = 2, json_path: str | None = None
         tmp.write_text(json.dumps(results, indent=1))
         tmp.replace(path)
 
-    results, failures = run_grid(scenes, MODES, seeds, jobs,
+    results, failures = run_grid(scenes, modes, seeds, jobs,
                                  Progress("report", unit="runs"), drones,
                                  save if json_path else None, policies, static_baseline)
     return tables(results, failures), not failures

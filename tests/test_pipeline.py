@@ -232,6 +232,25 @@ def test_report_seeds_flag_takes_ranges_lists_and_counts():
             _seed_list(bad)
 
 
+def test_report_runs_the_modes_asked_for_and_names_a_bad_one(monkeypatch, capsys):
+    from services import report
+    from services.cli import main
+
+    ran = []
+
+    def fake_grid(scenes, modes, seeds, *args, **kwargs):
+        ran.extend((s, m, k) for s in scenes for m in modes for k in seeds)
+        return [], []
+
+    monkeypatch.setattr(report, "run_grid", fake_grid)
+    assert main(["report", "--scenes", "street-sparse", "--seeds", "0-1",
+                 "--modes", "collaborative,centralized"]) == 0
+    assert ran == [("street-sparse", m, k) for m in ("collaborative", "centralized")
+                   for k in (0, 1)]
+    assert main(["report", "--scenes", "street-sparse", "--modes", "solo"]) == 2
+    assert "--modes: solo is not a mode" in capsys.readouterr().err
+
+
 def test_a_failing_report_run_is_listed_and_the_others_kept(monkeypatch, tmp_path):
     from services import report
 
