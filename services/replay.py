@@ -145,13 +145,30 @@ TUNED_RATE_HZ = 4.0
 #:   seed, misses 38.8 -> 34.5, switches 10.5 -> 6.5; the annotated boxes 89.6 ->
 #:   95.6.  Measured with it on, the earlier choices still hold (local gate 0.45: 82.6;
 #:   the manager's gate 0.4: 83.3, 2 m: 82.9; the geometric-only pass at 3 sigma: 77.7).
+#: * the crowd rules of the depth cameras' defaults (:class:`TrackerConfig`) kept but
+#:   for two: no statistical bound on the manager's gate and links (``dtm_gate_sigma``,
+#:   ``link_break_sigma``) and neighbours' trackers copied however near one of ours
+#:   (``neighbour_birth_clearance_m`` 0).  At 2 fps a new tracker's velocity rests on
+#:   one or two metre-noisy foot points for most of the 10 frames, so two cameras'
+#:   trackers of one person differ by more standard deviations than the bound allows,
+#:   stay unlinked, and each reports the person; and with a person every metre in the
+#:   sample a copy refused for clearance is someone we do not track.  Over the
+#:   30 seeds: all the crowd rules 76.4, bounds off 77.7, clearance off 77.0, both
+#:   off 78.6 (seeds 0-9, used to choose: 79.1; 10-29: 78.3, 73.0-84.8).  Before the
+#:   crowd rules it was 80.2: the 1.6 left lies in how the manager now links and agrees
+#:   ids (the earlier look-up links kept first instead of one assignment over all pairs:
+#:   78.7; with the ids' margin and the information gate undone too: 78.9; the rest is
+#:   ids agreed once every message is in rather than message by message), which the
+#:   plaza's ring needs and a complete graph of six cameras does not.
 #:
 #: The annotated boxes as perfect detections: 82.9 with the defaults, 95.6 with this.
 REPLAY_TRACKER = replace(TrackerConfig(), dtm_appearance_gate=0.5, merge_gate=3.0,
                          merge_velocity=3.0, lda_appearance_gate=0.4,
                          lda_geometric_only_gate=0.0, announce_tentative=True,
                          report_max_misses=2, link_break_m=0.25, dtm_gate_m=1.5,
-                         confirm_hits=1, gallery_front_boxes=True)
+                         confirm_hits=1, gallery_front_boxes=True,
+                         dtm_gate_sigma=np.inf, link_break_sigma=np.inf,
+                         neighbour_birth_clearance_m=0.0)
 #: Both datasets' images.
 IMAGE_SIZE = (1920, 1080)
 MIN_SHARED_GROUND_M2 = 4.0
