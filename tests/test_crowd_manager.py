@@ -220,10 +220,9 @@ def test_a_stale_look_up_entry_naming_the_wrong_neighbours_tracker_is_dropped():
     assert "b" not in a.lookup[index_of(a, 2)]
 
 
-def test_a_link_is_kept_against_a_marginally_nearer_newcomer(monkeypatch):
-    """``LINK_CONTINUITY``: a's tracker linked to b's lies 0.30 m from it when another
-    tracker of a's turns up 0.25 m from it on the other side: the existing link is kept
-    (ids would flicker otherwise); at full cost the newcomer takes it."""
+def _one_person_then_seen_by_b_alone():
+    """a and b track one walking person, linked, for six frames; in the seventh only b
+    detects them.  The trackers (a observed, not yet fused) and b's message."""
     cams = {"a": camera(0, 0, 0), "b": camera(30, 0, 180)}
     graph = {"a": ["b"], "b": ["a"]}
     trackers = make(cams)
@@ -232,7 +231,14 @@ def test_a_link_is_kept_against_a_marginally_nearer_newcomer(monkeypatch):
         step(trackers, cams, graph, person(k), k)
     trackers["a"].observe(6, 6 * DT, cams["a"], *nothing())
     trackers["b"].observe(6, 6 * DT, cams["b"], *detections(cams["b"], person(6)))
-    msg = wire(trackers["b"].outgoing())
+    return trackers, wire(trackers["b"].outgoing())
+
+
+def test_a_link_is_kept_against_a_marginally_nearer_newcomer(monkeypatch):
+    """``LINK_CONTINUITY``: a's tracker linked to b's lies 0.30 m from it when another
+    tracker of a's turns up 0.25 m from it on the other side: the existing link is kept
+    (ids would flicker otherwise); at full cost the newcomer takes it."""
+    trackers, msg = _one_person_then_seen_by_b_alone()
     theirs = msg.predictions[0].astype(float)
     a = trackers["a"].tracks
     linked = int(a.ids[0])
@@ -261,15 +267,7 @@ def test_a_neighbours_information_far_from_our_tracker_is_not_fused():
     is fused into a's tracker (P shrinks); the same detection moved 2 m aside (many
     standard deviations of P + R) is left out, and a's tracker is updated as with no
     message at all; with the gate opened it would be fused."""
-    cams = {"a": camera(0, 0, 0), "b": camera(30, 0, 180)}
-    graph = {"a": ["b"], "b": ["a"]}
-    trackers = make(cams)
-    person = lambda k: ([1], walk([15, 0], [0.5, 0], k)[None], {"a", "b"})
-    for k in range(6):
-        step(trackers, cams, graph, person(k), k)
-    trackers["a"].observe(6, 6 * DT, cams["a"], *nothing())
-    trackers["b"].observe(6, 6 * DT, cams["b"], *detections(cams["b"], person(6)))
-    msg = wire(trackers["b"].outgoing())
+    trackers, msg = _one_person_then_seen_by_b_alone()
     assert trackers["a"].tracks.lookup[0]["b"] == msg.ids[0]
     U = msg.info_matrices.astype(float)
     assert measurement_from_information(msg.info_vectors.astype(float), U)[2].tolist() == [True]
