@@ -54,7 +54,8 @@ from .pilot import Pilot, reached
 from .sharing import SharedBeliefs
 from .viewpoints import DEFAULT_POLICY, ViewpointChooser, centre_viewpoints, check_policy
 
-#: No viewpoint recommendation for this long: hold (the issue's failsafe).
+#: No viewpoint recommendation for this long: hold (a failsafe: a drone whose chooser has
+#: gone silent stops where it is rather than flying on to a stale viewpoint).
 VIEWPOINT_TIMEOUT_S = 1.0
 #: armed and this high above home: already flying (an agent restarted in flight)
 AIRBORNE_M = 1.0

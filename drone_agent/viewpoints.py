@@ -1,7 +1,7 @@
 """Viewpoints for drones before there is a learned policy: hover over the scene centre.
 
-The flight-stack issue asks for "a simple rule for now (hover over the scene centre)".
-Read literally, two drones would meet at one point, so the rule spreads them: drone i of
+The simple rule is to hover over the scene centre.  Read literally, two drones would
+meet at one point, so the rule spreads them: drone i of
 n hovers on the scene's long axis through the centre, ``spacing_m`` apart from the next,
 at its flight height (its start height), and looks outward along that axis, the first
 half one way and the second half the other.  With the default 45-degree camera that
