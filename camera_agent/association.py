@@ -17,10 +17,15 @@ def mahalanobis_xy(track_xy: np.ndarray, track_cov: np.ndarray, meas_xy: np.ndar
                    meas_cov: np.ndarray) -> np.ndarray:
     """d_M of eq. (6) between tracker predictions (n, 2) and measurements (m, 2); the
     covariance of each pair is the sum of the position blocks of P̄_i and R_j."""
-    diff = meas_xy[None, :, :] - track_xy[:, None, :]
-    cov = track_cov[:, None, :, :] + meas_cov[None, :, :, :]
+    return mahalanobis(meas_xy[None, :, :] - track_xy[:, None, :],
+                       track_cov[:, None, :, :] + meas_cov[None, :, :, :])
+
+
+def mahalanobis(diff: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """sqrt(d^T C^-1 d) for differences (..., k) and their covariances (..., k, k),
+    broadcast over the leading axes."""
     sol = np.linalg.solve(cov, diff[..., None])[..., 0]
-    return np.sqrt(np.maximum(np.einsum("nmi,nmi->nm", diff, sol), 0.0))
+    return np.sqrt(np.maximum(np.einsum("...i,...i->...", diff, sol), 0.0))
 
 
 def euclidean_xy(a_xy: np.ndarray, b_xy: np.ndarray) -> np.ndarray:

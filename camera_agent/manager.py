@@ -102,6 +102,12 @@ def _mask(indices: np.ndarray, n: int) -> np.ndarray:
     return mask
 
 
+def _within(distance: np.ndarray, sigmas: np.ndarray, sigma_gate: float) -> np.ndarray:
+    """``distance`` where the pair differs by at most ``sigma_gate`` standard
+    deviations, infinite elsewhere (the manager's statistical bound)."""
+    return np.where(sigmas <= sigma_gate, distance, np.inf)
+
+
 def _estimates(tracks: TrackSet) -> TrackEstimates:
     idx = tracks.reportable()
     return TrackEstimates(tracks.ids[idx].copy(), tracks.global_ids[idx].copy(),
@@ -246,8 +252,7 @@ class CameraTracker:
             k = local[informed]
             diff = z[informed, :2] - self.tracks.x[k][:, POSITION]
             cov = self.tracks.P[k][:, :2, :2] + R[informed, :2, :2]
-            d2 = np.einsum("ni,ni->n", diff, np.linalg.solve(cov, diff[..., None])[..., 0])
-            agree[informed] = d2 < self.config.lda_gate ** 2
+            agree[informed] = lda.mahalanobis(diff, cov) < self.config.lda_gate
         return agree
 
     def _reannounce_to(self, senders: set[str]) -> None:
@@ -323,12 +328,13 @@ class CameraTracker:
             k = local_of.get(msg.lookup.get(int(nid), {}).get(me, -1))
             if k is not None:
                 known[k, j] = True
-        dist = self._state_distance(everyone, x_c, cfg.dtm_gate_sigma)
+        metric, sigmas = self._state_distance(everyone, x_c)
+        dist = _within(metric, sigmas, cfg.dtm_gate_sigma)
         s_d = lda.geometric_similarity(dist, cfg.dtm_gate_m, cfg.dtm_gate_m)
         s_a, seen = self._neighbour_appearance(msg, np.arange(m), everyone)
         cost = lda.association_cost(s_d, s_a, dist < cfg.dtm_gate_m,
                                     cfg.dtm_appearance_gate + 1e-9, seen)
-        kept = self._state_distance(everyone, x_c, cfg.link_break_sigma)
+        kept = _within(metric, sigmas, cfg.link_break_sigma)
         keep_ok = known & (kept <= cfg.link_break_m)
         return np.where(keep_ok, LINK_CONTINUITY * kept / cfg.dtm_gate_m, cost)
 
@@ -347,21 +353,21 @@ class CameraTracker:
         if len(t) == 0:
             return np.zeros(0, dtype=np.int64)
         j, s = np.nonzero(msg.global_ids[:, None] == t.global_ids[None, :])
+        apart = _within(*self._state_distance(s, msg.predictions[j].astype(float)),
+                        self.config.link_break_sigma)
         stale = ((link[j] != s) & (t.misses[s] > msg.misses[j])
-                 & (np.diagonal(self._state_distance(s, msg.predictions[j].astype(float),
-                                                     self.config.link_break_sigma))
-                    > self.config.link_break_m))
+                 & (np.diagonal(apart) > self.config.link_break_m))
         s = np.unique(s[stale])
         t.global_ids[s] = t.fresh_global_ids(len(s))
         t.births[s] = t.frame
         return t.ids[s].copy()
 
-    def _state_distance(self, local: np.ndarray, b: np.ndarray, sigma_gate: float
-                        ) -> np.ndarray:
+    def _state_distance(self, local: np.ndarray, b: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray]:
         """The manager's Euclidean distance (sec. 4.3), in metres, between our trackers
         ``local`` (n indices) and a neighbour's states (m, 7): ground position plus
-        velocity times ``dtm_velocity_s``; infinite where the pair differs by more than
-        ``sigma_gate`` standard deviations.
+        velocity times ``dtm_velocity_s``; and by how many standard deviations each pair
+        differs (both (n, m); :func:`_within` gates the one by the other).
 
         The velocity term: people crossing each other are close in position but not in
         velocity; without it their trackers get linked (and their ids merged) as they
@@ -380,9 +386,7 @@ class CameraTracker:
         block = [0, 1, 5, 6]  # POSITION and VELOCITY
         S = 2.0 * t.P[np.ix_(local, block, block)] if len(local) else np.zeros((0, 4, 4))
         diff = b[None, :, block] - a[:, None, block]
-        sol = np.linalg.solve(S[:, None], diff[..., None])[..., 0]
-        sigmas = np.sqrt(np.maximum(np.einsum("nmi,nmi->nm", diff, sol), 0.0))
-        return np.where(sigmas <= sigma_gate, metric, np.inf)
+        return metric, lda.mahalanobis(diff, S[:, None])
 
     def _neighbour_appearance(self, msg: TrackerMessage, cols: np.ndarray,
                               rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
