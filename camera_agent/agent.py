@@ -24,11 +24,16 @@ hooks its viewpoint decision onto the same moment (``on_estimates``).
 Frame-synchronous mode (simulation): frame k is fused once every neighbour's frame-k
 message is in or the deadline passes, then the agent goes on with what it has; a missing
 or dead neighbour never blocks it.  Real-time mode: the agent runs on the frames as they
-come and fuses each neighbour's latest message if it is no older than ``max_age``.
+come and fuses, at each, every neighbour message that arrived since the previous one; the
+tracker brings each to this frame's capture time from its own (``stamp``, in the time
+base the devices share: docs/time.md) and refuses, counting them per neighbour, those
+from the future beyond the clocks' tolerance, older than the retention window
+(``max_age``) or older than one already fused.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import queue
 import sys
@@ -44,7 +49,8 @@ from services.mesh import LinkFaults, MeshSettings, Stop, open_session, say
 from sim_bridge.site import Site, SiteError
 
 from .geometry import PinholeCamera
-from .manager import CameraTracker
+from .manager import CameraTracker, refused_summary
+from .tracks import TrackerConfig
 from .video import VIDEO_NOISE, VIDEO_TRACKER, Observation, VideoCamera
 
 
@@ -52,9 +58,9 @@ FRAMES_AHEAD_LIMIT = 64
 """Frame-synchronous: a neighbour's message for a frame this far beyond the newest this
 agent knows of (see :meth:`CameraAgent._horizon`) is refused: no simulator runs that far
 ahead of a live agent, and such frames would sit in the inbox for ever (a spoofer's
-"timestamp from the future").  In real time only each neighbour's latest message is
-kept, and frame numbers are each agent's own (a video camera counts from its start), so
-there is no such bound."""
+"timestamp from the future").  In real time frame numbers are each agent's own (a video
+camera counts from its start): the bound there is on the capture time
+(:attr:`camera_agent.tracks.TrackerConfig.clock_tolerance_s`)."""
 #: A video camera's ids are numbered from wall-clock ticks of this rate (see
 #: camera_agent.tracks.LIFE_ID_BLOCK: under 256 new trackers per tick).
 VIDEO_LIFE_TICKS_HZ = 4.0
@@ -62,7 +68,8 @@ VIDEO_LIFE_TICKS_HZ = 4.0
 
 class CameraAgent:
     def __init__(self, site: Site, camera_id: str, settings: MeshSettings,
-                 deadline_ms: float = 100.0, realtime: bool = False, max_age_ms: float = 500.0,
+                 deadline_ms: float = 100.0, realtime: bool = False,
+                 max_age_ms: float | None = None,
                  pose_max_age_s: float = 2.0, shared=None, on_estimates=None,
                  faults: LinkFaults = LinkFaults(), video: VideoCamera | None = None,
                  frames: int | None = None, own_pose=None):
@@ -71,7 +78,9 @@ class CameraAgent:
         (nobody steps its frames) and does not classify.  ``faults``: injected on what it
         sends its neighbours (tests and benchmarks).  ``own_pose``: a drone's, required:
         a callable giving its (position, yaw in degrees) from its flight telemetry now,
-        or None while it has none."""
+        or None while it has none.  ``max_age_ms``: in real time, the oldest a
+        neighbour's message may be to be fused (default: the tracker's
+        ``retention_s``)."""
         static, drones = [c.id for c in site.cameras], [d.id for d in site.drones]
         if camera_id not in static + drones:
             known = ", ".join(static + drones)
@@ -93,7 +102,7 @@ class CameraAgent:
         self.beliefs_received: dict[str, int] = {}  # belief messages per peer
         self.pose_max_age = pose_max_age_s
         self.deadline = deadline_ms / 1e3
-        self.realtime, self.max_age = realtime, max_age_ms / 1e3
+        self.realtime = realtime
         self.video, self.video_frames = video, frames
         if video is not None:
             if shared is not None:
@@ -102,15 +111,15 @@ class CameraAgent:
             # its frames count from 0 at every start: its ids take a wall-clock origin
             # (quarter seconds), so a restarted video camera never reissues the ids its
             # neighbours still hold from its earlier life
-            self.tracker = CameraTracker(camera_id, VIDEO_TRACKER, VIDEO_NOISE,
-                                         video.extractor.dim,
+            self.tracker = CameraTracker(camera_id, _retained(VIDEO_TRACKER, max_age_ms),
+                                         VIDEO_NOISE, video.extractor.dim,
                                          life_origin=int(time.time() * VIDEO_LIFE_TICKS_HZ))
         else:
-            self.tracker = CameraTracker(camera_id, site.tracker_config(),
+            self.tracker = CameraTracker(camera_id, _retained(site.tracker_config(), max_age_ms),
                                          site.tracker_noise(camera_id), site.sensor.appearance_dim)
         self._frames: queue.Queue[bytes] = queue.Queue()
         self._inbox: dict[int, dict[str, object]] = defaultdict(dict)
-        self._latest: dict[str, tuple[float, object]] = {}
+        self._pending: dict[str, list] = defaultdict(list)  # real time: not fused yet
         self._arrived = threading.Condition()
         self._end_frames: int | None = None
         self.frame, self.cycle_ms, self.dropped = -1, 0.0, 0
@@ -150,9 +159,10 @@ class CameraAgent:
             return
         with self._arrived:
             self.received[sender] = self.received.get(sender, 0) + 1
-            if not self.realtime and msg.frame > self.frame:
+            if self.realtime:
+                self._pending[sender].append(msg)
+            elif msg.frame > self.frame:
                 self._inbox[msg.frame][sender] = msg
-            self._latest[sender] = (time.monotonic(), msg)
             self._arrived_late("tracks", sender, msg.frame)
             self._arrived.notify_all()
 
@@ -284,18 +294,26 @@ class CameraAgent:
                 "neighbours": self.neighbours,
                 "mode": "realtime" if self.realtime else "frame-synchronous",
                 "received": dict(self.received), "dropped": self.dropped,
+                "refused": self.refused(),
                 "beliefs_received": dict(self.beliefs_received),
                 "injected_losses": sum(p.lost for p in self._faulty)}
+
+    def refused(self) -> dict[str, dict[str, int]]:
+        """Neighbour messages the tracker refused, by neighbour and reason (see
+        :meth:`camera_agent.manager.CameraTracker.fuse`)."""
+        return {sender: dict(reasons) for sender, reasons in self.tracker.refused.items()}
 
     # -- the loop ---------------------------------------------------------------------
     def _neighbour_messages(self, frame: int) -> list:
         """This frame's neighbour messages: wait for all of them until the deadline
-        (frame-synchronous), or take each neighbour's latest fresh one (real time)."""
+        (frame-synchronous), or take every one that arrived since the last frame (real
+        time; the tracker times each by its stamp)."""
         with self._arrived:
             if self.realtime:
-                now = time.monotonic()
-                return [m for sender, (t, m) in self._latest.items()
-                        if sender in self.neighbours and now - t <= self.max_age]
+                inbox = [m for sender, pending in self._pending.items()
+                         if sender in self.neighbours for m in pending]
+                self._pending.clear()
+                return inbox
             give_up = time.monotonic() + self.deadline
             wanted = set(self.neighbours)
             while (not wanted <= self._inbox[frame].keys()
@@ -365,7 +383,8 @@ class CameraAgent:
         self.cycle_ms = 1e3 * (computing + time.perf_counter() - start)
         self.frame = frame
         pub_estimates.put(encode_estimates(EstimatesMessage(
-            sender=self.camera_id, frame=frame, cycle_ms=self.cycle_ms, ids=est.ids,
+            sender=self.camera_id, frame=frame, stamp=float(self.tracker.tracks.time),
+            cycle_ms=self.cycle_ms, ids=est.ids,
             global_ids=est.global_ids, x=est.x, P=est.P, measured=est.measured,
             beliefs=beliefs)))
         if self.on_estimates is not None:
@@ -457,5 +476,15 @@ class CameraAgent:
             for entity in [*reversed(declared), *self._track_subs.values()]:
                 entity.undeclare()
             self._track_subs = {}
-        say(f"{me}: done at frame {self.frame}")
+        refused = refused_summary(self.refused())
+        say(f"{me}: done at frame {self.frame}" + (f"; refused {refused}" if refused else ""))
         return 0
+
+
+def _retained(config: TrackerConfig, max_age_ms: float | None) -> TrackerConfig:
+    """``config`` with the real-time retention window ``max_age_ms`` (None: as it is)."""
+    if max_age_ms is None:
+        return config
+    if not 0 < max_age_ms <= 60_000:
+        raise SiteError(f"--max-age-ms must be in (0, 60000], got {max_age_ms:g}")
+    return dataclasses.replace(config, retention_s=max_age_ms / 1e3)

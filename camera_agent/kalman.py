@@ -41,24 +41,28 @@ VELOCITY = slice(5, 7)   # vx, vy
 H = np.eye(MEASUREMENT_DIM, STATE_DIM)
 
 
-def transition_matrix(dt: float) -> np.ndarray:
+def transition_matrix(dt) -> np.ndarray:
     """Constant-velocity transition F(dt): ground position integrates velocity; base
-    height, width and height are constant."""
-    F = np.eye(STATE_DIM)
-    F[0, 5] = F[1, 6] = dt
+    height, width and height are constant.  ``dt`` a scalar gives (7, 7); an array of
+    intervals (n,) gives one matrix each, (n, 7, 7)."""
+    dt = np.asarray(dt, dtype=float)
+    F = np.broadcast_to(np.eye(STATE_DIM), dt.shape + (STATE_DIM, STATE_DIM)).copy()
+    F[..., 0, 5] = F[..., 1, 6] = dt
     return F
 
 
-def process_noise(dt: float, accel_std: float, shape_std: float) -> np.ndarray:
+def process_noise(dt, accel_std: float, shape_std: float) -> np.ndarray:
     """Process noise Q(dt): white acceleration (std ``accel_std`` m/s^2) on the ground
-    motion, a random walk (std ``shape_std`` m per step) on base height, width, height."""
+    motion, a random walk (std ``shape_std`` m per step) on base height, width, height.
+    Batched over ``dt`` as :func:`transition_matrix` is."""
+    dt = np.asarray(dt, dtype=float)
     q = accel_std ** 2
-    Q = np.zeros((STATE_DIM, STATE_DIM))
+    Q = np.zeros(dt.shape + (STATE_DIM, STATE_DIM))
     for p, v in ((0, 5), (1, 6)):
-        Q[p, p] = q * dt ** 4 / 4.0
-        Q[p, v] = Q[v, p] = q * dt ** 3 / 2.0
-        Q[v, v] = q * dt ** 2
-    Q[2, 2] = Q[3, 3] = Q[4, 4] = shape_std ** 2
+        Q[..., p, p] = q * dt ** 4 / 4.0
+        Q[..., p, v] = Q[..., v, p] = q * dt ** 3 / 2.0
+        Q[..., v, v] = q * dt ** 2
+    Q[..., 2, 2] = Q[..., 3, 3] = Q[..., 4, 4] = shape_std ** 2
     return Q
 
 
@@ -92,6 +96,69 @@ def measurement_from_information(u: np.ndarray, U: np.ndarray
     z = np.zeros(u5.shape)
     z[informed] = np.einsum("nij,nj->ni", R[informed], u5[informed])
     return z, R, informed
+
+
+def delayed_information(u: np.ndarray, U: np.ndarray, x_then: np.ndarray,
+                        P_then: np.ndarray, since: np.ndarray, lag: np.ndarray,
+                        accel_std: float, shape_std: float) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. (3)-(4) at the capture instant: a neighbour's information (u, U) (n, 7) and
+    (n, 7, 7), measured at t', brought to the local capture time t = t' + ``lag`` as
+    information on the state at t, for summing with the local camera's own (eq. 4).
+
+    A delayed measurement is not a measurement of the present state with a bigger
+    covariance: the motion between t' and t is part of the local prior at t, so its
+    noise is correlated with that prior.  This conditions on it exactly.  The local
+    tracker's estimate (``x_then``, ``P_then``) at t' - ``since`` (its previous cycle)
+    predicted to t' gives the prior there, p(x_t'); the constant-velocity model gives
+    the joint of (x_t', x_t) and so the backward conditional x_t' | x_t ~ N(c + J x_t,
+    Sigma) (the Rauch-Tung-Striebel smoother gain J).  The neighbour's likelihood of
+    x_t', integrated over that conditional, is Gaussian in x_t:
+
+        A = (I + U Sigma)^-1 U,   U_t = J^T A J,   u_t = J^T (I + U Sigma)^-1 u - J^T A c.
+
+    When the tracker had no measurement between t' - since and t (the information at
+    t' is the only one since its previous cycle) the result is exactly that of fusing
+    at t' and predicting to t.  A message older than the tracker's previous cycle
+    (``since`` < 0) is retrodicted from that estimate with the process noise of the gap,
+    which forgets that the cycles since then updated it: an approximation that errs on
+    the side of weight the delayed information is given, since Sigma is the larger
+    for it.  The shape random walk is per step (:func:`process_noise`), so a zero
+    interval adds no noise; rows with ``lag`` 0 are returned as they are.
+    """
+    since, lag = np.asarray(since, dtype=float), np.asarray(lag, dtype=float)
+    u_t, U_t = u.copy(), U.copy()
+    rows = np.flatnonzero(lag != 0)
+    if len(rows) == 0:
+        return u_t, U_t
+    a, b = since[rows], lag[rows]
+
+    def motion(dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        Q = process_noise(np.abs(dt), accel_std, shape_std)
+        Q[dt == 0] = 0.0
+        return transition_matrix(dt), Q
+
+    F_a, Q_a = motion(a)
+    F_b, Q_b = motion(b)
+    m, P1 = predict_each(x_then[rows], P_then[rows], F_a, Q_a)
+    m_t, P_t = predict_each(m, P1, F_b, Q_b)
+    J = np.linalg.solve(P_t, F_b @ P1).transpose(0, 2, 1)   # P1 F_b^T P_t^-1
+    Sigma = P1 - J @ P_t @ J.transpose(0, 2, 1)
+    c = m - np.einsum("nij,nj->ni", J, m_t)
+    G = np.linalg.inv(np.eye(STATE_DIM) + U[rows] @ Sigma)
+    A = G @ U[rows]
+    A = 0.5 * (A + A.transpose(0, 2, 1))
+    Jt = J.transpose(0, 2, 1)
+    U_t[rows] = Jt @ A @ J
+    U_t[rows] = 0.5 * (U_t[rows] + U_t[rows].transpose(0, 2, 1))
+    u_t[rows] = np.einsum("nij,nj->ni", Jt, np.einsum("nij,nj->ni", G, u[rows])
+                          - np.einsum("nij,nj->ni", A, c))
+    return u_t, U_t
+
+
+def predict_each(x: np.ndarray, P: np.ndarray, F: np.ndarray, Q: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`predict` with one transition (n, 7, 7) and noise per tracker."""
+    return np.einsum("nij,nj->ni", F, x), F @ P @ F.transpose(0, 2, 1) + Q
 
 
 def sum_information(owners: np.ndarray, u: np.ndarray, U: np.ndarray, count: int

@@ -35,7 +35,9 @@ from protocol import TrackerMessage
 from . import association as lda
 from .calibration import CalibratedCamera
 from .geometry import PinholeCamera
-from .kalman import POSITION, STATE_DIM, VELOCITY, measurement_from_information, sum_information
+from .kalman import (POSITION, STATE_DIM, VELOCITY, delayed_information,
+                     measurement_from_information, predict, process_noise, sum_information,
+                     transition_matrix)
 from .measurement import SensorNoise, frame_measurements, in_clear_view
 from .tracks import Contributions, TrackerConfig, TrackSet
 
@@ -59,6 +61,16 @@ class TrackEstimates:
     x: np.ndarray           # (n, 7)
     P: np.ndarray           # (n, 7, 7)
     measured: np.ndarray    # (n,) bool: the camera's own detections updated it lately
+
+    def predicted(self, dt: float, config: TrackerConfig) -> "TrackEstimates":
+        """The estimates ``dt`` seconds after their capture time, by the trackers' own
+        motion model: what a consumer of a camera's estimates (the evaluator, a drone's
+        policy) reads at an instant that is not the camera's capture instant."""
+        if dt == 0 or len(self.ids) == 0:
+            return self
+        x, P = predict(self.x, self.P, transition_matrix(dt),
+                       process_noise(abs(dt), config.accel_std, config.shape_std))
+        return TrackEstimates(self.ids, self.global_ids, x, P, self.measured)
 
 
 @dataclass
@@ -108,6 +120,13 @@ def _within(distance: np.ndarray, sigmas: np.ndarray, sigma_gate: float) -> np.n
     return np.where(sigmas <= sigma_gate, distance, np.inf)
 
 
+def refused_summary(refused: Mapping[str, Mapping[str, int]]) -> str:
+    """Refused neighbour messages (:attr:`CameraTracker.refused`) as one line, such as
+    "cam2 3 stale, cam3 1 future"; '' when none were."""
+    return ", ".join(f"{sender} {n} {why}" for sender, reasons in sorted(refused.items())
+                     for why, n in sorted(reasons.items()) if n)
+
+
 def _estimates(tracks: TrackSet) -> TrackEstimates:
     idx = tracks.reportable()
     return TrackEstimates(tracks.ids[idx].copy(), tracks.global_ids[idx].copy(),
@@ -120,14 +139,21 @@ class CameraTracker:
 
     def __init__(self, camera_id: str, config: TrackerConfig = TrackerConfig(),
                  noise: SensorNoise = SensorNoise(), feature_dim: int = 512,
-                 life_origin: int | None = None):
-        """``life_origin``: see :attr:`TrackSet.life_origin` (None: the first frame)."""
+                 life_origin: int | None = None, align_time: bool = True):
+        """``life_origin``: see :attr:`TrackSet.life_origin` (None: the first frame).
+        ``align_time`` False fuses every neighbour's message as if captured now, as
+        fusion did before messages were time-aligned: for measuring what the
+        alignment buys (``ommatidia bench --realtime``), never for deployment."""
         self.camera_id = camera_id
         self.noise = noise
         self.tracks = TrackSet(camera_id, config, feature_dim, life_origin=life_origin)
         self.timings = Timings()
         self._own = Contributions.empty()
         self._heard: dict[str, int] = {}  # neighbour -> the last frame it was heard
+        self.align_time = align_time
+        self._fused_stamp: dict[str, float] = {}  # neighbour -> its newest fused stamp
+        #: neighbour -> reason -> messages refused (see :meth:`fuse`)
+        self.refused: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
         #: Local id of the tracker each of the last frame's detections went to (matched
         #: or born from it), -1 for none (a sliver box): what ties a per-detection
         #: output, such as the logo classifier's, to a tracker.
@@ -193,26 +219,42 @@ class CameraTracker:
 
     def fuse(self, messages: Iterable[TrackerMessage]) -> None:
         """Distributed tracker manager (sec. 4.3) then the Kalman-consensus update
-        (eq. 4-5) with the neighbours' messages of this frame (none: single view)."""
+        (eq. 4-5) with the neighbours' messages that arrived since the last cycle
+        (none: single view), each fused at this camera's capture time.
+
+        Every message carries its capture time (``stamp``, in the time base all devices
+        share, docs/time.md).  Its predictions are brought to the local capture time
+        with the motion model, so that the manager links and the consensus term (eq. 5)
+        compares priors of one instant, and its information is fused as a delayed
+        measurement (:func:`camera_agent.kalman.delayed_information`).  A sender's
+        newest message makes the links, ids and consensus term; an older one that came
+        in the same cycle (a neighbour capturing faster than we do) adds its
+        information through the same links.  Messages stamped further ahead than the
+        clocks may differ, older than the retention window, or not newer than one
+        already fused from their sender are refused and counted in :attr:`refused`:
+        none is ever fused as current, and none moves a tracker back in time."""
         timer = self.timings.start()
         t = self.tracks
         contributions = self._own
         linked: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-        messages = sorted((m for m in messages if m.sender != self.camera_id),
-                          key=lambda m: m.sender)
-        self._reannounce_to({m.sender for m in messages})
+        newest, earlier = self._admit(messages)
+        self._reannounce_to(set(newest))
         lost: list[np.ndarray] = []
         claims: list[tuple[TrackerMessage, np.ndarray, np.ndarray]] = []
-        for msg in messages:
+        for sender, (msg, lag) in newest.items():
             if len(msg.ids) == 0:
                 continue
             link = self._link(msg, lost)
+            for heard, heard_lag in earlier.get(sender, []):
+                rows, local = self._rows_linked(heard, msg, link)
+                contributions = contributions.concat(self._information_at_now(
+                    local, heard.info_vectors[rows], heard.info_matrices[rows],
+                    heard.stamp, heard_lag)[0])
             keep = np.flatnonzero(link >= 0)
             local = link[keep]
-            u_c, U_c = msg.info_vectors[keep].astype(float), msg.info_matrices[keep].astype(float)
-            agree = self._information_agrees(local, u_c, U_c)
-            contributions = contributions.concat(Contributions(local[agree], u_c[agree],
-                                                               U_c[agree]))
+            own, agree = self._information_at_now(local, msg.info_vectors[keep],
+                                                  msg.info_matrices[keep], msg.stamp, lag)
+            contributions = contributions.concat(own)
             self._share_identity(msg, keep, local)
             claims.append((msg, keep, local))
             self._learn_appearance(msg, keep, local)
@@ -232,8 +274,67 @@ class CameraTracker:
         self._own = Contributions.empty()
         timer.lap("manager", len(t))
 
-    def _information_agrees(self, local: np.ndarray, u: np.ndarray, U: np.ndarray
-                            ) -> np.ndarray:
+    def _admit(self, messages: Iterable[TrackerMessage]
+               ) -> tuple[dict[str, tuple[TrackerMessage, float]],
+                          dict[str, list[tuple[TrackerMessage, float]]]]:
+        """The messages to fuse, with how long before the local capture time each was
+        captured (its lag, seconds): each sender's newest, its predictions brought to
+        the local capture time, and the sender's earlier ones of this cycle (oldest
+        first).  Refused ones are counted by sender and reason (see :meth:`fuse`)."""
+        cfg, now = self.config, self.tracks.time or 0.0
+        newest: dict[str, tuple[TrackerMessage, float]] = {}
+        earlier: dict[str, list[tuple[TrackerMessage, float]]] = defaultdict(list)
+        for msg in sorted((m for m in messages if m.sender != self.camera_id),
+                          key=lambda m: (m.sender, m.stamp)):
+            age, lag = now - msg.stamp, self._lag(msg)
+            if age < -cfg.clock_tolerance_s:
+                reason = "future"
+            elif age > cfg.retention_s:
+                reason = "stale"
+            elif msg.stamp <= self._fused_stamp.get(msg.sender, -np.inf):
+                reason = "out of order"
+            else:
+                self._fused_stamp[msg.sender] = msg.stamp
+                if msg.sender in newest:
+                    earlier[msg.sender].append(newest[msg.sender])
+                newest[msg.sender] = (msg, lag)
+                continue
+            self.refused[msg.sender][reason] += 1
+        for sender, (msg, lag) in newest.items():
+            if lag != 0 and len(msg.ids):
+                x = msg.predictions.astype(float) @ transition_matrix(lag).T
+                newest[sender] = (msg.model_copy(update={"predictions": x}), lag)
+        return newest, earlier
+
+    @staticmethod
+    def _rows_linked(heard: TrackerMessage, newest: TrackerMessage, link: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """The rows of ``heard`` (an earlier message of the sender of ``newest``) whose
+        trackers the sender's newest message linked, and the local trackers they are
+        linked to."""
+        same = heard.ids[:, None] == newest.ids[None, :]
+        rows, cols = np.nonzero(same)
+        kept = link[cols] >= 0
+        return rows[kept], link[cols[kept]]
+
+    def _information_at_now(self, local: np.ndarray, u: np.ndarray, U: np.ndarray,
+                            stamp: float, lag: float) -> tuple[Contributions, np.ndarray]:
+        """A neighbour's information (eq. 3) for our linked trackers ``local``, measured
+        ``lag`` seconds before the local capture time: gated as our own detections
+        are (:meth:`_information_agrees`), then fused as a delayed measurement.  Also
+        which of ``local`` passed the gate."""
+        u, U = u.astype(float), U.astype(float)
+        agree = self._information_agrees(local, u, U, lag)
+        local, u, U = local[agree], u[agree], U[agree]
+        if lag != 0 and len(local):
+            t, cfg = self.tracks, self.config
+            u, U = delayed_information(u, U, t.x_previous[local], t.P_previous[local],
+                                       stamp - t.time_previous[local],
+                                       np.full(len(local), lag), cfg.accel_std, cfg.shape_std)
+        return Contributions(local, u, U), agree
+
+    def _information_agrees(self, local: np.ndarray, u: np.ndarray, U: np.ndarray,
+                            lag: float = 0.0) -> np.ndarray:
         """Which of a neighbour's contributions (eq. 3) to our linked trackers ``local``
         pass the gate our own detections pass (eq. 6: ``lda_gate`` standard deviations
         of P + R); contributions without information (the neighbour did not measure
@@ -245,12 +346,14 @@ class CameraTracker:
         and our next association with it.  The neighbour's information is its detection
         with the detection's own covariance, so it can be checked as ours are: a
         contribution that fails is left out of this frame's update (eq. 4) and
-        consensus (eq. 5), and the link stands for the ids."""
+        consensus (eq. 5), and the link stands for the ids.  Information measured
+        ``lag`` seconds ago is compared with where our tracker was then."""
         z, R, informed = measurement_from_information(u, U)
         agree = np.ones(len(local), dtype=bool)
         if informed.any():
             k = local[informed]
-            diff = z[informed, :2] - self.tracks.x[k][:, POSITION]
+            x = self.tracks.x[k]
+            diff = z[informed, :2] - (x[:, POSITION] - lag * x[:, VELOCITY])
             cov = self.tracks.P[k][:, :2, :2] + R[informed, :2, :2]
             agree[informed] = lda.mahalanobis(diff, cov) < self.config.lda_gate
         return agree
@@ -328,7 +431,7 @@ class CameraTracker:
             k = local_of.get(msg.lookup.get(int(nid), {}).get(me, -1))
             if k is not None:
                 known[k, j] = True
-        metric, sigmas = self._state_distance(everyone, x_c)
+        metric, sigmas = self._state_distance(everyone, x_c, self._lag(msg))
         dist = _within(metric, sigmas, cfg.dtm_gate_sigma)
         s_d = lda.geometric_similarity(dist, cfg.dtm_gate_m, cfg.dtm_gate_m)
         s_a, seen = self._neighbour_appearance(msg, np.arange(m), everyone)
@@ -353,7 +456,8 @@ class CameraTracker:
         if len(t) == 0:
             return np.zeros(0, dtype=np.int64)
         j, s = np.nonzero(msg.global_ids[:, None] == t.global_ids[None, :])
-        apart = _within(*self._state_distance(s, msg.predictions[j].astype(float)),
+        apart = _within(*self._state_distance(s, msg.predictions[j].astype(float),
+                                              self._lag(msg)),
                         self.config.link_break_sigma)
         stale = ((link[j] != s) & (t.misses[s] > msg.misses[j])
                  & (np.diagonal(apart) > self.config.link_break_m))
@@ -362,7 +466,11 @@ class CameraTracker:
         t.births[s] = t.frame
         return t.ids[s].copy()
 
-    def _state_distance(self, local: np.ndarray, b: np.ndarray
+    def _lag(self, msg: TrackerMessage) -> float:
+        """How long before the local capture ``msg`` was captured (0 unaligned)."""
+        return (self.tracks.time or 0.0) - msg.stamp if self.align_time else 0.0
+
+    def _state_distance(self, local: np.ndarray, b: np.ndarray, lag: float = 0.0
                         ) -> tuple[np.ndarray, np.ndarray]:
         """The manager's Euclidean distance (sec. 4.3), in metres, between our trackers
         ``local`` (n indices) and a neighbour's states (m, 7): ground position plus
@@ -376,15 +484,22 @@ class CameraTracker:
         trackers of neighbouring people.  The neighbour's covariance is not sent
         (sec. 4.3), so the difference is taken to have twice ours (position and
         velocity, 4 dof): its trackers fused much of the same information, so this
-        over-states the spread and the gate errs wide.  A copy of a neighbour's tracker
-        has the wide prior ``NEIGHBOUR_PRIOR_STD`` and is gated by the metres alone."""
+        over-states the spread and the gate errs wide.  A neighbour's state captured
+        ``lag`` seconds earlier and brought to now by the motion model has that
+        covariance predicted over the lag (F P F^T + Q).  A copy of a neighbour's
+        tracker has the wide prior ``NEIGHBOUR_PRIOR_STD`` and is gated by the metres
+        alone."""
         t = self.tracks
         a = t.x[local]
         pos = lda.euclidean_xy(a[:, POSITION], b[:, POSITION])
         vel = lda.euclidean_xy(a[:, VELOCITY], b[:, VELOCITY])
         metric = np.hypot(pos, self.config.dtm_velocity_s * vel)
         block = [0, 1, 5, 6]  # POSITION and VELOCITY
-        S = 2.0 * t.P[np.ix_(local, block, block)] if len(local) else np.zeros((0, 4, 4))
+        P = t.P[local]
+        theirs = P if lag == 0 else predict(
+            np.zeros((len(local), STATE_DIM)), P, transition_matrix(lag),
+            process_noise(abs(lag), self.config.accel_std, self.config.shape_std))[1]
+        S = (P + theirs)[:, block][:, :, block] if len(local) else np.zeros((0, 4, 4))
         diff = b[None, :, block] - a[:, None, block]
         return metric, lda.mahalanobis(diff, S[:, None])
 

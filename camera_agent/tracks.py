@@ -95,6 +95,16 @@ class TrackerConfig:
     #: of the boxes overlap another and 17 % have a nearer one over them, it pays (see
     #: ``services.replay.REPLAY_TRACKER``).
     gallery_front_boxes: bool = False
+    #: A neighbour's message is fused at the local capture time from its own capture
+    #: time (``CameraTracker.fuse``, docs/time.md).  One stamped after the local
+    #: capture is normal up to the time a camera takes to process a frame before it
+    #: fuses (the message came in meanwhile) plus the clocks' error (NTP on a LAN keeps
+    #: devices within a few milliseconds); stamped further ahead than
+    #: ``clock_tolerance_s`` it is from a clock a deployment must not have.  One older
+    #: than ``retention_s`` describes people who have since walked a metre or more.
+    #: Both are refused and counted.
+    clock_tolerance_s: float = 0.25
+    retention_s: float = 1.0
 
 
 #: A tracker set's local ids start at LIFE_ID_BLOCK per frame of the first frame it
@@ -147,6 +157,13 @@ class TrackSet:
     births: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     x: np.ndarray = field(default_factory=lambda: np.zeros((0, STATE_DIM)))
     P: np.ndarray = field(default_factory=lambda: np.zeros((0, STATE_DIM, STATE_DIM)))
+    #: each tracker's estimate at the end of the previous cycle, and when that was (its
+    #: birth for a tracker born since): where a neighbour's delayed information is
+    #: fused from (:func:`camera_agent.kalman.delayed_information`)
+    x_previous: np.ndarray = field(default_factory=lambda: np.zeros((0, STATE_DIM)))
+    P_previous: np.ndarray = field(
+        default_factory=lambda: np.zeros((0, STATE_DIM, STATE_DIM)))
+    time_previous: np.ndarray = field(default_factory=lambda: np.zeros(0))
     hits: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     misses: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     confirmed: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
@@ -179,7 +196,8 @@ class TrackSet:
     def __len__(self) -> int:
         return len(self.ids)
 
-    _PER_TRACK = ("ids", "global_ids", "births", "x", "P", "hits", "misses", "confirmed",
+    _PER_TRACK = ("ids", "global_ids", "births", "x", "P", "x_previous", "P_previous",
+                  "time_previous", "hits", "misses", "confirmed",
                   "last_frame", "clear_misses", "gallery", "gallery_valid", "gallery_scores",
                   "gallery_assoc", "gallery_own", "appearance_sent")
 
@@ -209,7 +227,8 @@ class TrackSet:
             else np.where(np.asarray(global_ids) < 0, self._own_ids(ids), global_ids),
             "births": np.full(n, self.frame, dtype=np.int64) if births is None
             else np.asarray(births, dtype=np.int64),
-            "x": x, "P": P,
+            "x": x, "P": P, "x_previous": x, "P_previous": P,
+            "time_previous": np.full(n, self.time if self.time is not None else 0.0),
             "hits": np.ones(n, dtype=np.int64), "misses": np.zeros(n, dtype=np.int64),
             "confirmed": np.full(n, confirmed),
             "last_frame": np.full(n, self.frame if detected else -1, dtype=np.int64),
@@ -251,6 +270,8 @@ class TrackSet:
         tracker counts one more miss until something updates it."""
         if self.time is not None and len(self):
             dt = time - self.time
+            self.x_previous, self.P_previous = self.x, self.P
+            self.time_previous = np.full(len(self), self.time)
             self.x, self.P = predict(self.x, self.P, transition_matrix(dt),
                                      process_noise(dt, self.config.accel_std,
                                                    self.config.shape_std))

@@ -85,14 +85,21 @@ class FrameSource:
 
     A file's or folder's frame ``k`` is at ``k / fps`` seconds, so a recorded sequence
     runs the same however fast it is processed; a stream's frames are stamped with the
-    time they are read, since a live camera does not wait for a slow tracker and the
-    filter's motion model needs the real time between the frames it is given.  The
-    first frame is read when the source is opened: a file OpenCV cannot decode fails
+    time they are read, on the wall clock, the time base every device of a network
+    shares (docs/time.md): a live camera does not wait for a slow tracker, and the
+    filter's motion model and the neighbours' fusion need the real capture instant.
+    ``start_at`` (a time-base instant, seconds since the Unix epoch) plays a file as a
+    live camera instead: frame ``k`` is released at ``start_at + k / fps`` on the wall
+    clock and stamped so, which is how a recording joins a network of live devices.
+    The first frame is read when the source is opened: a file OpenCV cannot decode fails
     here, not mid-run.
     """
 
-    def __init__(self, spec: str | Path, fps: float | None = None):
+    def __init__(self, spec: str | Path, fps: float | None = None,
+                 start_at: float | None = None):
         self.spec = str(spec)
+        self.start_at = start_at
+        self.skipped = 0  # frames a file played as a live camera lost to a slow consumer
         self.live = self.spec.lower().startswith(STREAM_SCHEMES)
         path = Path(self.spec)
         self._paths: list[Path] | None = None
@@ -128,16 +135,29 @@ class FrameSource:
 
     def frames(self, limit: int | None = None) -> Iterator[Frame]:
         """The source's frames, at most ``limit``; a source is read once."""
-        start = time.monotonic()
         image, k = self._first, 0
         self._first = None
         if image is None:
             raise VideoError(f"{self.spec}: the frames were read already")
         while image is not None and (limit is None or k < limit):
-            stamp = time.monotonic() - start if self.live else k / self.fps
+            if self.live:
+                stamp = time.time()
+            elif self.start_at is None:
+                stamp = k / self.fps
+            else:
+                stamp = self.start_at + k / self.fps
+                time.sleep(max(0.0, stamp - time.time()))
             yield Frame(k, stamp, image)
             k += 1
             image = self._next(k)
+            # played as a live camera: frames whose time has passed while the consumer
+            # worked are gone, as a camera's driver hands over the newest frame
+            while (self.start_at is not None and image is not None
+                   and self.start_at + (k + 1) / self.fps <= time.time()
+                   and (limit is None or k + 1 < limit)):
+                self.skipped += 1
+                k += 1
+                image = self._next(k)
         self.close()
 
     def _next(self, k: int) -> np.ndarray | None:

@@ -27,7 +27,7 @@ from pydantic import (
 )
 from pydantic_core import core_schema
 
-SCHEMA_VERSION = 6
+SCHEMA_VERSION = 7
 """Version of the wire format; bump it whenever a field changes meaning or layout.
 (2: look-up tables travel as columns, and every message names its kind.  3: tracker
 messages send u and U only for the rows that carry information.  4: estimates say which

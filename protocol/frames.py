@@ -41,6 +41,7 @@ truth       f     frame               int
 \           c     classes             bin, m x <i8
 estimates   s     sender              str
 \           f     frame               int
+\           t     stamp               float64
 \           c     cycle_ms            float64
 \           i     ids                 bin, n x <i8
 \           g     global_ids          bin, n x <i8
@@ -185,6 +186,9 @@ class EstimatesMessage(WireModel):
 
     sender: Name
     frame: Count
+    stamp: Real
+    """Capture time of the frame the estimates are of, in the network's time base
+    (docs/time.md): a consumer reading them at another instant predicts them there."""
     cycle_ms: NonNegativeReal
     """Wall-clock time the agent spent on this frame."""
     ids: Annotated[np.ndarray, Array(np.int64, ("n",), unique="local tracker ids")]
@@ -302,6 +306,7 @@ _ESTIMATES = Layout(
     "estimates",
     Scalar("s", "sender", str),
     Scalar("f", "frame", int),
+    Scalar("t", "stamp", float),
     Scalar("c", "cycle_ms", float),
     Blob("i", "ids"),
     Blob("g", "global_ids"),

@@ -79,6 +79,15 @@ def metrics_table(rec: RunRecord) -> str:
     t = rec.timing_ms
     lines.append(f"time: {t['total'] / 1e3:.1f} s total, camera cycle {t['camera_cycle']:.2f} ms, "
                  f"{rec.message_bytes['bytes_per_tracker']:.0f} bytes per tracker per message")
+    if rec.realtime:
+        r = rec.realtime
+        refused = ", ".join(f"{n} {why}" for why, n in r["refused"].items()) or "none"
+        lines.append(
+            f"real time: link delay {r['delay_ms']:g} ms +- {r['jitter_ms']:g}, cameras at "
+            f"{' & '.join(f'{h:g}' for h in r['rates_hz'])} Hz, clock offsets "
+            f"{r['clock_offset_ms'][0]:g} to {r['clock_offset_ms'][1]:g} ms; messages fused "
+            f"{r['message_age_ms']['mean']:.0f} ms after capture (p95 "
+            f"{r['message_age_ms']['p95']:.0f}), refused: {refused}")
     return "\n".join(lines)
 
 
@@ -161,8 +170,17 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise SiteError("--static-baseline flies no drones: leave out --drones")
         site.static_baseline()  # a clear error if the site has no baseline cameras
         label += " static baseline"
+    progress = None if args.quiet else Progress(label)
+    if args.realtime:
+        from .realtime import RealTime, run_realtime
+        if args.mode != "collaborative" or args.drones or args.static_baseline:
+            raise SiteError("--realtime runs the collaborative network of static cameras: "
+                            "leave out --mode, --drones and --static-baseline")
+        timing = RealTime.of_site(site, args.delay_ms, args.jitter_ms)
+        return emit(run_realtime(site, args.seed, args.frames, timing, progress=progress),
+                    args, label + " real time")
     rec = run_scene(site, args.mode, args.seed, args.frames,
-                    progress=None if args.quiet else Progress(label), drones=args.drones,
+                    progress=progress, drones=args.drones,
                     policy=args.policy, weights=args.weights,
                     freeze_at=_freeze_at(args), static_baseline=args.static_baseline)
     return emit(rec, args, label)
@@ -213,9 +231,12 @@ def cmd_sim(args: argparse.Namespace) -> int:
                    await_agents=tuple(a for a in (args.wait_for or "").split(",") if a))
 
 
-def _faults(args: argparse.Namespace):
+def _faults(args: argparse.Namespace, site):
+    """The injected link faults: the flags, the delay and jitter defaulting to the
+    site's ``[mesh]`` ones."""
     from .mesh import LinkFaults
-    return LinkFaults(args.loss, args.delay_ms)
+    return LinkFaults(args.loss, site.mesh.delay_ms if args.delay_ms is None else args.delay_ms,
+                      site.mesh.jitter_ms if args.jitter_ms is None else args.jitter_ms)
 
 
 def cmd_camera(args: argparse.Namespace) -> int:
@@ -228,14 +249,14 @@ def cmd_camera(args: argparse.Namespace) -> int:
         if not args.calibration or args.static_baseline:
             raise SiteError("--video needs --calibration, and a video camera does not "
                             "classify (no --static-baseline)")
-        video = open_video_camera(args)  # every file checked before joining the mesh
+        video = open_video_camera(args, args.start_at)  # every file checked before joining
     # in the static baseline every camera classifies and shares with its ring neighbours
     shared = SharedBeliefs(args.id, site.classifier_params().classes,
                            site.neighbours_of(args.id), _freeze_at(args)) \
         if args.static_baseline and args.id in {c.id for c in site.cameras} else None
     agent = CameraAgent(site, args.id, _settings(args, args.id, site), args.deadline_ms,
                         args.realtime, args.max_age_ms, shared=shared, video=video,
-                        frames=args.frames, faults=_faults(args))
+                        frames=args.frames, faults=_faults(args, site))
     return agent.run()
 
 
@@ -254,7 +275,7 @@ def cmd_drone(args: argparse.Namespace) -> int:
         return run_drone(site, args.id, args.mavlink, settings, viewpoint, args.on_exit,
                          viewpoints=args.viewpoints, policy=args.policy, weights=args.weights,
                          freeze_at=_freeze_at(args), deadline_ms=args.deadline_ms,
-                         health_timeout_s=args.health_timeout, faults=_faults(args))
+                         health_timeout_s=args.health_timeout, faults=_faults(args, site))
     except DroneError as err:
         print(f"ommatidia: {err}", file=sys.stderr)
         return 1
@@ -305,8 +326,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     perception = Perception(args.policy, args.weights, args.freeze_beliefs,
                             args.static_baseline)
     return up(site, args.scene, args.seed, args.frames, args.json, args.out,
-              args.deadline_ms, args.port, args.drones, perception, _faults(args),
-              args.record, args.restart, args.tls, args.logs)
+              args.deadline_ms, args.port, args.drones, perception, _faults(args, site),
+              args.record, args.restart, args.tls, args.logs, args.realtime)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -330,6 +351,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.fuzz:
         from .fuzz import fuzz_report
         print(fuzz_report(args.fuzz, Progress("fuzzing", "cases")), flush=True)
+        return 0
+    if args.realtime:
+        from .realtime import realtime_report
+        print(realtime_report(args.scene, args.seeds, args.frames, args.jobs,
+                              Progress(f"real time, {args.scene}", "runs")), flush=True)
         return 0
     if args.mpc:
         from drone_agent.bench_mpc import main as mpc_benchmark
@@ -489,14 +515,27 @@ def _trail_seconds(text: str) -> float:
     return value
 
 
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {value}")
-    return value
+def _float_where(accept, what: str):
+    """An argparse type: a finite number for which ``accept`` holds."""
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if not (math.isfinite(value) and accept(value)):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {value}")
+        return value
+    return parse
+
+
+_positive_float = _float_where(lambda v: v > 0, "a positive number")
+
+
+def _start_time(text: str) -> float:
+    """--start-at: seconds since the Unix epoch, or "now"."""
+    return time.time() if text == "now" else _float_where(
+        lambda v: v > 0, "seconds since the Unix epoch or 'now'")(text)
+_non_negative_float = _float_where(lambda v: v >= 0, "a number >= 0")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -568,14 +607,26 @@ def build_parser() -> argparse.ArgumentParser:
                           "that classify the people's logos")
     policy_flags(run)
     baseline_flag(run)
+    run.add_argument("--realtime", action="store_true",
+                     help="cameras capture at their own rates and phases ([[cameras]] "
+                          "rate_hz, phase_ms), with their own clocks (clock_offset_ms, "
+                          "clock_drift_ppm), over links that delay messages (docs/time.md)")
+    run.add_argument("--delay-ms", type=_non_negative_float, default=None, metavar="MS",
+                     help="with --realtime: link delay (default: the site's [mesh] delay_ms)")
+    run.add_argument("--jitter-ms", type=_non_negative_float, default=None, metavar="MS",
+                     help="with --realtime: std of the delay (default: [mesh] jitter_ms)")
     run.set_defaults(func=cmd_run)
 
     def fault_flags(p: argparse.ArgumentParser) -> None:
         p.add_argument("--loss", type=float, default=0.0, metavar="P",
                        help="tests and benchmarks: drop each message to the neighbours "
                             "with probability P")
-        p.add_argument("--delay-ms", type=float, default=0.0, metavar="MS",
-                       help="tests and benchmarks: deliver messages to the neighbours MS late")
+        p.add_argument("--delay-ms", type=float, default=None, metavar="MS",
+                       help="tests and benchmarks: deliver messages to the neighbours MS late "
+                            "(default: the site's [mesh] delay_ms, 0)")
+        p.add_argument("--jitter-ms", type=float, default=None, metavar="MS",
+                       help="tests and benchmarks: ... give or take a normal jitter of std MS "
+                            "(messages may then overtake each other; default [mesh] jitter_ms)")
 
     def mesh_flags(p: argparse.ArgumentParser) -> None:
         p.add_argument("--connect", metavar="ENDPOINTS",
@@ -648,8 +699,15 @@ def build_parser() -> argparse.ArgumentParser:
                         help="frame-synchronous: longest wait for neighbours' messages")
     camera.add_argument("--realtime", action="store_true",
                         help="fuse the latest neighbour data instead of waiting per frame")
-    camera.add_argument("--max-age-ms", type=float, default=500.0,
-                        help="real time: oldest neighbour data still fused")
+    camera.add_argument("--max-age-ms", type=float, default=None,
+                        help="real time: oldest neighbour message still fused, by its capture "
+                             "time (default: the tracker's retention_s, 1 s)")
+    camera.add_argument("--start-at", type=_start_time, default=None, metavar="T|now",
+                        help="with --video FILE: play it as a live camera whose first frame "
+                             "is at T, seconds since the Unix epoch on the wall clock, or now, "
+                             "so that its stamps are in the mesh's time base (docs/time.md; "
+                             "default: the file's own times, k / fps, as fast as it is "
+                             "processed); a stream is always stamped as it is read")
     camera.add_argument("--video", metavar="SOURCE",
                         help="track a real camera's frames (video file, image folder, "
                              "rtsp:// or http:// stream; with --calibration, in real time) "
@@ -752,6 +810,11 @@ def build_parser() -> argparse.ArgumentParser:
     upp.add_argument("--logs", metavar="DIR",
                      help="keep each process's output in DIR/<name>.log (default: a "
                           "temporary folder; a process that dies has its last lines printed)")
+    upp.add_argument("--realtime", action="store_true",
+                     help="real time: the simulator publishes at the site's frame rate, "
+                          "each camera's frames stamped by its own clock ([[cameras]] "
+                          "clock_offset_ms, clock_drift_ppm), and the cameras fuse what has "
+                          "arrived at each frame (docs/time.md); static cameras only")
     upp.set_defaults(func=cmd_up)
 
     bench = sub.add_parser("bench", help="per-module times next to the paper's, message sizes")
@@ -770,6 +833,14 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--faults", action="store_true",
                        help="MOTA / IDF1 over the mesh with 0-50 %% of the messages between "
                             "agents lost, or 100-300 ms late")
+    bench.add_argument("--realtime", action="store_true",
+                       help="ground and image MOTA / IDF1 frame-synchronous vs real time: "
+                            "link delays 0-200 ms with 20 ms jitter, clock offsets, 4 and "
+                            "10 Hz cameras in one network, and without time alignment")
+    bench.add_argument("--seeds", type=_seed_list, default=(1, 2, 3, 4, 5), metavar="SEEDS",
+                       help="with --realtime: A-B, A,B,C or a count N (default 1-5)")
+    bench.add_argument("--jobs", type=_positive, default=2,
+                       help="with --realtime: runs in parallel")
     bench.add_argument("--fuzz", type=_positive, nargs="?", const=100_000, default=None,
                        metavar="CASES", help="hostile messages against every wire decoder "
                                              "(default 100000; needs the test extras)")

@@ -67,7 +67,7 @@ def seed_messages(frames: int = 3) -> dict[str, list[bytes]]:
             t.fuse([decode(wire[n]) for n in site.neighbours_of(c)])
             est = t.estimates()
             seeds["estimates"].append(encode_estimates(EstimatesMessage(
-                sender=c, frame=truth.frame, cycle_ms=1.0, ids=est.ids,
+                sender=c, frame=truth.frame, stamp=truth.time, cycle_ms=1.0, ids=est.ids,
                 global_ids=est.global_ids, x=est.x, P=est.P, measured=est.measured,
                 beliefs=np.full((len(est.ids), 2), 0.5))))
     seeds["estimates-origin"] = seeds["estimates"]

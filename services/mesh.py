@@ -15,6 +15,7 @@ keys, and peers talking to each other directly would go round it.
 
 from __future__ import annotations
 
+import bisect
 import json
 import os
 import signal
@@ -87,26 +88,37 @@ def tls_transport(folder: str, identity: str, listen: bool) -> dict:
 class LinkFaults:
     """Injected transport faults on what an agent sends its neighbours (tracker and
     belief messages), for tests and benchmarks: each message is lost with probability
-    ``loss``, and the rest arrive ``delay_ms`` late.  The evaluation channel (estimates)
-    and the camera's own sensor frames are spared: faults are between agents, and the
-    scores must still see every frame.  Losses are drawn from the sender's id, so a run
-    repeats."""
+    ``loss``, and the rest arrive ``delay_ms`` late, give or take a normal jitter of std
+    ``jitter_ms`` (never early; a message may then overtake an earlier one, as on a
+    network with jitter).  The evaluation channel (estimates) and the camera's own
+    sensor frames are spared: faults are between agents, and the scores must still see
+    every frame.  Losses and jitter are drawn from the sender's id, so a run repeats."""
 
     loss: float = 0.0
     delay_ms: float = 0.0
+    jitter_ms: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.loss <= 1.0:
             raise MeshError(f"--loss must be in [0, 1], got {self.loss}")
-        if not 0.0 <= self.delay_ms <= 60_000:
-            raise MeshError(f"--delay-ms must be in [0, 60000], got {self.delay_ms}")
+        for flag, value in (("--delay-ms", self.delay_ms), ("--jitter-ms", self.jitter_ms)):
+            if not 0.0 <= value <= 60_000:
+                raise MeshError(f"{flag} must be in [0, 60000], got {value}")
 
     def __bool__(self) -> bool:
-        return self.loss > 0 or self.delay_ms > 0
+        return self.loss > 0 or self.delay_ms > 0 or self.jitter_ms > 0
 
     def args(self) -> list[str]:
         """The agent flags that set these faults."""
-        return ["--loss", str(self.loss), "--delay-ms", str(self.delay_ms)] if self else []
+        if not self:
+            return []
+        return ["--loss", str(self.loss), "--delay-ms", str(self.delay_ms)] + (
+            ["--jitter-ms", str(self.jitter_ms)] if self.jitter_ms else [])
+
+    def delay_s(self, rng) -> float:
+        """One message's delay."""
+        jitter = self.jitter_ms * rng.standard_normal() if self.jitter_ms else 0.0
+        return max(0.0, self.delay_ms + jitter) / 1e3
 
     def wrap(self, publisher, sender: str) -> "FaultyPublisher":
         return FaultyPublisher(publisher, self, sender)
@@ -114,7 +126,8 @@ class LinkFaults:
 
 class FaultyPublisher:
     """A Zenoh publisher behind :class:`LinkFaults`: ``put`` drops or delays.  Delayed
-    messages leave in order from one thread, as a slow link would deliver them."""
+    messages leave from one thread when they are due: in order without jitter, as a
+    slow link delivers them."""
 
     def __init__(self, publisher, faults: LinkFaults, sender: str):
         import numpy as np
@@ -125,7 +138,7 @@ class FaultyPublisher:
         self._wake = threading.Condition()
         self._closed = False
         self._line = None
-        if faults.delay_ms > 0:
+        if faults.delay_ms > 0 or faults.jitter_ms > 0:
             self._line = threading.Thread(target=self._deliver, daemon=True)
             self._line.start()
 
@@ -137,7 +150,8 @@ class FaultyPublisher:
             self.publisher.put(data)
             return
         with self._wake:
-            self._due.append((time.monotonic() + self.faults.delay_ms / 1e3, data))
+            bisect.insort(self._due, (time.monotonic() + self.faults.delay_s(self.rng), data),
+                          key=lambda due: due[0])
             self._wake.notify()
 
     def _deliver(self) -> None:

@@ -45,6 +45,7 @@ class RunRecord:
     interrupted: bool = False  # stopped early (Ctrl-C): the scores cover ``frames``
     drones: dict = field(default_factory=dict)  # flight figures when drones flew
     classification: dict = field(default_factory=dict)  # TC / P when cameras classified
+    realtime: dict = field(default_factory=dict)  # timing and message ages in real time
 
     def unseen(self) -> dict | None:
         """On a site that replays a trajectory file, who of the people this run had
@@ -68,6 +69,8 @@ class RunRecord:
             out["drones"] = self.drones
         if self.classification:
             out["classification"] = self.classification
+        if self.realtime:
+            out["realtime"] = self.realtime
         return out
 
 

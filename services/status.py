@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+from camera_agent.manager import refused_summary
 from protocol import keys
 
 from .mesh import MeshSettings, open_session
@@ -39,5 +40,8 @@ def print_status(settings: MeshSettings, site: str | None, timeout: float) -> in
     print(f"{'site':14s} {'agent':12s} {'role':10s} {'frame':>6s} {'cycle ms':>9s}  neighbours")
     for r in rows:
         print(f"{r['site']:14s} {r['id']:12s} {r.get('role', '?'):10s} {r.get('frame', -1):6d} "
-              f"{r.get('cycle_ms', 0.0):9.2f}  {', '.join(r.get('neighbours', []))}")
+              f"{r.get('cycle_ms', 0.0):9.2f}  {', '.join(r.get('neighbours', []))}"
+              + (f"  refused: {text}" if (text := refused_summary(r.get("refused", {})))
+                 else ""))
     return 0
+

@@ -182,17 +182,22 @@ def up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | N
        out_dir: str | None, deadline_ms: float, port: int | None = None,
        drones: int = 0, perception: Perception = Perception(),
        faults: LinkFaults = LinkFaults(), record: str | None = None,
-       restart: bool = False, tls: str | None = None, logs: str | None = None) -> int:
+       restart: bool = False, tls: str | None = None, logs: str | None = None,
+       realtime: bool = False) -> int:
     """Run everything; the evaluator's exit code, or the first failing child's.  With
     ``tls`` (a folder; "" for a temporary one) over mutual TLS and access control, with
     new certificates where the folder has none.  Every process but the evaluator (whose
     progress and table are the run's output) writes to ``<logs>/<name>.log``; without
     ``logs`` to a temporary folder, so that a process that dies still has its last
-    lines printed."""
+    lines printed.  ``realtime``: the simulator publishes at the site's frame rate
+    whatever the agents do, each camera's frames stamped by its clock, and the cameras
+    fuse what has arrived at each frame (docs/time.md)."""
+    if realtime and drones:
+        raise SiteError("--realtime runs the static cameras: leave out --drones")
     with certificates(site, tls) as folder, log_folder(logs) as log_dir:
         return _up(site, scene, seed, frames, json_path, out_dir, deadline_ms,
                    LocalMesh(port, folder, scene, log_dir), drones, perception, faults,
-                   record, restart)
+                   record, restart, realtime)
 
 
 @contextlib.contextmanager
@@ -232,7 +237,7 @@ def certificates(site: Site, tls: str | None):
 def _up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | None,
         out_dir: str | None, deadline_ms: float, mesh: LocalMesh, drones: int,
         perception: Perception, faults: LinkFaults, record: str | None,
-        restart: bool) -> int:
+        restart: bool, realtime: bool = False) -> int:
     interrupted = False
     try:
         router = mesh.start_router()
@@ -246,10 +251,12 @@ def _up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | 
         if out_dir:
             eval_args += ["--out", out_dir]
         evaluator = mesh.start("evaluator", *eval_args, terminal=True)
+        timing = ["--realtime"] if realtime else []
         for cam in site.cameras:
             mesh.start(cam.id, "camera", scene, "--id", cam.id, "--deadline-ms", str(deadline_ms),
-                       *perception.baseline_args(), *perception.freeze_args(), *faults.args())
-        sim_args = ["sim", scene, "--seed", str(seed), *perception.baseline_args()]
+                       *perception.baseline_args(), *perception.freeze_args(), *faults.args(),
+                       *timing)
+        sim_args = ["sim", scene, "--seed", str(seed), *perception.baseline_args(), *timing]
         if frames:
             sim_args += ["--frames", str(frames)]
         awaited = [d.id for d in site.drones[:drones]]

@@ -117,10 +117,11 @@ def open_detector(spec: str, score_threshold: float | None, tiles: tuple[int, in
     return OnnxDetector(spec, tiles=tiles, **threshold)
 
 
-def open_video_camera(args) -> VideoCamera:
+def open_video_camera(args, start_at: float | None = None) -> VideoCamera:
     """The real camera of `ommatidia video` / `ommatidia camera --video` arguments, in
-    the order a user would fix them: the video, the calibration, the models."""
-    source = FrameSource(args.video, args.fps)
+    the order a user would fix them: the video, the calibration, the models.
+    ``start_at``: a file plays as a live camera from then (see :class:`FrameSource`)."""
+    source = FrameSource(args.video, args.fps, start_at)
     camera = open_camera(args.calibration, source.width, source.height)
     detector = open_detector(args.detector, args.score_threshold, args.tiles)
     extractor = OnnxReid(args.reid) if args.reid else HsvHistogram()

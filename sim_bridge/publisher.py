@@ -7,7 +7,11 @@ makes a run over the mesh reproduce `ommatidia run` exactly.  "Live" is the agen
 liveliness token: a dead agent is waited for no longer (it stalls nobody), one
 that comes back is waited for again, and while no camera is alive at all (the router is
 down: every token vanishes) the sequence holds until the mesh is back.  With
-``realtime`` it publishes at the site's frame rate whatever the agents do.
+``realtime`` it publishes at the site's frame rate whatever the agents do, each static
+camera's frames stamped by that camera's own clock (:mod:`sim_bridge.clocks`: the site's
+``clock_offset_ms`` and ``clock_drift_ppm``; docs/time.md).  Per-camera rates and phases
+are the in-process real-time world's (``services.realtime``): here every camera
+captures at the site's frame rate.
 
 With ``mavlink`` it also plays every drone's autopilot (:class:`sim_bridge.autopilot.Fleet`:
 a MAVLink endpoint per drone, flying in real time, its state estimate's errors drawn
@@ -35,6 +39,7 @@ from protocol import (ControlMessage, ProtocolError, SensorMessage, TruthMessage
 from services.mesh import MeshError, MeshSettings, Stop, open_session, say
 
 from .autopilot import Fleet as AutopilotFleet
+from .clocks import camera_clocks
 from .site import Site
 from .world import World
 
@@ -55,12 +60,14 @@ SUBSCRIBERS_WAIT_S = 10.0
 SENSOR_RESEND_S = 1.0
 
 
-def sensor_message(frame, camera=None) -> SensorMessage:
+def sensor_message(frame, camera=None, stamp: float | None = None) -> SensorMessage:
     """A :class:`SensorFrame` as the wire message (float64 kept: agents must see what the
     in-process pipeline sees), with the pose of ``camera`` when given (a drone's: where
-    its autopilot estimates it is) instead of the one the frame was rendered from."""
+    its autopilot estimates it is) instead of the one the frame was rendered from, and
+    stamped ``stamp`` when given (the camera's own clock) instead of the frame's time."""
     cam = frame.camera if camera is None else camera
-    return SensorMessage(camera_id=frame.camera_id, frame=frame.frame, time=frame.time,
+    return SensorMessage(camera_id=frame.camera_id, frame=frame.frame,
+                         time=frame.time if stamp is None else stamp,
                          focal=cam.focal, cx=cam.cx, cy=cam.cy, width=cam.width,
                          height=cam.height, rotation=cam.rotation, position=cam.position,
                          boxes=frame.boxes, depth=frame.depth, features=frame.features,
@@ -276,6 +283,7 @@ def _serve(site, world, name, cams, settings, wait_agents_s, step_timeout_s, rea
         pub_control.put(encode_control(ControlMessage(event="start", frames=world.frames,
                                                       seed=seed)))
         period = 1.0 / site.frame_rate_hz
+        clocks = camera_clocks(site)
         for k in range(world.frames):
             if stop:
                 break
@@ -283,8 +291,10 @@ def _serve(site, world, name, cams, settings, wait_agents_s, step_timeout_s, rea
             started = time.monotonic()
             rendered, estimated = _drone_cameras(site, autopilots)
             truth, sensed = world.step(rendered)
-            frames_out = {c: encode_sensor(sensor_message(f, estimated.get(c)))
-                          for c, f in sensed.items()}
+            # in real time each static camera stamps its frames with its own clock
+            frames_out = {c: encode_sensor(sensor_message(
+                f, estimated.get(c), clocks[c].read(f.time) if realtime and c in clocks else None))
+                for c, f in sensed.items()}
             with changed:
                 waiting_for = live()
             published = time.monotonic()

@@ -113,6 +113,16 @@ class CameraSpec(_Intrinsics):
     position: Point3
     yaw_deg: float = Field(description="optical-axis heading, degrees CCW from world +x")
     pitch_deg: float = Field(gt=-90, lt=90, description="tilt below the horizon, degrees")
+    # Real time (`run --realtime`, `bench --realtime`; docs/time.md): when the camera
+    # captures, and how its clock differs from the network's time base.
+    rate_hz: PositiveFloat | None = Field(
+        None, description="capture rate in real time, Hz (default: the site's frame rate)")
+    phase_ms: NonNegativeFloat = Field(
+        0.0, description="first capture this long after the sequence starts, ms")
+    clock_offset_ms: float = Field(
+        0.0, ge=-60_000, le=60_000, description="the camera's clock minus the time base, ms")
+    clock_drift_ppm: float = Field(
+        0.0, ge=-1000, le=1000, description="its clock's rate error, parts per million")
 
     def model(self) -> PinholeCamera:
         return self.model_at(self.position, self.yaw_deg, self.pitch_deg)
@@ -341,6 +351,11 @@ class MeshSpec(_Strict):
     listen: list[str] = Field(default_factory=list, description="endpoints a peer listens on")
     tls: str | None = Field(None, description="folder of the site's certificates "
                             "(`ommatidia certs`): join over mutual TLS")
+    delay_ms: NonNegativeFloat = Field(
+        0.0, le=60_000, description="simulated link delay of messages between agents, ms "
+        "(real time in the simulator and `up`; a real network has its own)")
+    jitter_ms: NonNegativeFloat = Field(
+        0.0, le=60_000, description="std of the simulated delay's variation, ms")
 
 
 class GeoOrigin(_Strict):

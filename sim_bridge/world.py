@@ -68,12 +68,22 @@ class World:
              ) -> tuple[GroundTruth, dict[str, SensorFrame]]:
         """Advance one frame: the ground truth and every static camera's detections,
         plus those of each drone in ``drone_cameras`` (its camera at its current pose)."""
-        truth = self.pedestrians.step()
-        self.frame += 1
-        sensed = {cid: s.observe(truth) for cid, s in self.sensors.items()}
+        truth = self.advance()
+        sensed = {cid: self.sense(cid, truth) for cid in self.sensors}
         for d, cam in (drone_cameras or {}).items():
             sensed[d] = self.drone_sensors[d].observe(truth, cam)
         return truth, sensed
+
+    def advance(self) -> GroundTruth:
+        """Move the pedestrians on one frame, sensing nothing: for a caller that has
+        each camera capture at instants of its own (:meth:`sense`)."""
+        self.frame += 1
+        return self.pedestrians.step()
+
+    def sense(self, camera_id: str, truth: GroundTruth) -> SensorFrame:
+        """What static camera ``camera_id`` detects of ``truth`` (one draw of its
+        sensor's noise)."""
+        return self.sensors[camera_id].observe(truth)
 
     def __iter__(self) -> Iterator[tuple[GroundTruth, dict[str, SensorFrame]]]:
         """The remaining frames up to ``frames``."""

@@ -7,6 +7,7 @@ import sys
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from services.mesh import FaultyPublisher, LinkFaults, MeshError
@@ -58,9 +59,33 @@ def test_delay_delivers_in_order_and_never_early():
     assert sink.undeclared and threading.active_count() < 50
 
 
+def test_jitter_varies_the_delay_never_below_zero_and_may_reorder():
+    sink = Recorder()
+    faults = LinkFaults(delay_ms=20.0, jitter_ms=30.0)
+    rng = np.random.default_rng(0)
+    delays = [faults.delay_s(rng) for _ in range(2000)]
+    assert min(delays) == 0.0 and 0.015 < np.mean(delays) < 0.035 and np.std(delays) > 0.01
+    link = FaultyPublisher(sink, faults, "cam1")
+    sent = {}
+    for i in range(40):
+        sent[bytes([i])] = time.monotonic()
+        link.put(bytes([i]))
+        time.sleep(0.002)
+    deadline = time.monotonic() + 5.0
+    while len(sink.got) < 40 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    got = [d for _, d in sink.got]
+    assert sorted(got) == sorted(sent) and got != sorted(got)  # all of them, not in order
+    assert all(t >= sent[d] for t, d in sink.got)
+    link.undeclare()
+
+
 def test_no_faults_is_the_plain_publisher_and_bad_values_are_named():
     assert not LinkFaults() and LinkFaults().args() == []
     assert LinkFaults(0.1, 50.0).args() == ["--loss", "0.1", "--delay-ms", "50.0"]
+    assert LinkFaults(0, 50.0, 10.0).args()[-2:] == ["--jitter-ms", "10.0"]
+    with pytest.raises(MeshError, match="--jitter-ms must be in"):
+        LinkFaults(jitter_ms=-1)
     with pytest.raises(MeshError, match="--loss must be in"):
         LinkFaults(loss=1.5)
     with pytest.raises(MeshError, match="--delay-ms must be in"):

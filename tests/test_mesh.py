@@ -234,7 +234,7 @@ def test_a_camera_follows_the_drones_as_they_fly(router):
 def empty_report(sender, frame):
     """An agent's estimates for ``frame`` with nobody in them (what paces the simulator)."""
     return encode_estimates(EstimatesMessage(
-        sender=sender, frame=frame, cycle_ms=1.0, ids=np.zeros(0, np.int64),
+        sender=sender, frame=frame, stamp=frame / 4.0, cycle_ms=1.0, ids=np.zeros(0, np.int64),
         global_ids=np.zeros(0, np.int64), x=np.zeros((0, 7)), P=np.zeros((0, 7, 7)),
         measured=np.zeros(0, bool), beliefs=np.zeros((0, 0))))
 
@@ -490,25 +490,57 @@ def test_a_camera_restarted_mid_sequence_fuses_its_first_frame_with_its_neighbou
     assert "fused without" not in said and "dropped" not in said, said
 
 
-def test_a_realtime_camera_takes_a_neighbour_whose_frames_run_ahead(router):
-    # in real time each agent numbers its own frames (a video camera from its start):
-    # a neighbour started earlier is thousands of frames "ahead", and must be heard
+@contextlib.contextmanager
+def realtime_cam1(router):
+    """A real-time camera agent cam1 of street-sparse, up, and a session beside it."""
     cam = ommatidia("camera", "street-sparse", "--id", "cam1", "--realtime",
                     env={"OMMATIDIA_CONNECT": router})
     try:
         wait_alive(router, "street-sparse", ["cam1"])
         session = open_session(MeshSettings(connect=(router,)))
         try:
-            session.put(keys.tracks("street-sparse", "cam2"),
-                        encode(TrackerMessage.empty("cam2", 5000, 200.0)))
-            time.sleep(1.0)
-            info = next(r for r in agent_status(session, "street-sparse", 2.0)
-                        if r["id"] == "cam1")
+            yield session
         finally:
             session.close()
-        assert info["received"] == {"cam2": 1} and info["dropped"] == 0
     finally:
         stop(cam)
+
+
+def cam1_status(session) -> dict:
+    return next(r for r in agent_status(session, "street-sparse", 2.0) if r["id"] == "cam1")
+
+
+def test_a_realtime_camera_takes_a_neighbour_whose_frames_run_ahead(router):
+    # in real time each agent numbers its own frames (a video camera from its start):
+    # a neighbour started earlier is thousands of frames "ahead", and must be heard
+    with realtime_cam1(router) as session:
+        session.put(keys.tracks("street-sparse", "cam2"),
+                    encode(TrackerMessage.empty("cam2", 5000, 200.0)))
+        time.sleep(1.0)
+        info = cam1_status(session)
+    assert info["received"] == {"cam2": 1} and info["dropped"] == 0
+
+
+def test_a_realtime_camera_refuses_and_counts_messages_stamped_out_of_time(router):
+    """A neighbour's message stamped further in the future than the clocks may differ,
+    or older than the retention window, is refused, counted per neighbour and shown by
+    `ommatidia status`; one in time is fused (docs/time.md)."""
+    with realtime_cam1(router) as session:
+        for stamp in (10.0 + 30.0, 10.0 - 5.0, 10.0 - 0.1):  # future, stale, in time
+            session.put(keys.tracks("street-sparse", "cam2"),
+                        encode(TrackerMessage.empty("cam2", 40, stamp)))
+        time.sleep(0.5)
+        _, sensed = World(load_site("street-sparse"), 0, 1).step()
+        session.put(keys.sensor("street-sparse", "cam1"),
+                    encode_sensor(sensor_message(sensed["cam1"], stamp=10.0)))
+        give_up = time.monotonic() + 30
+        while (info := cam1_status(session))["frame"] < 0 and time.monotonic() < give_up:
+            time.sleep(0.2)
+        res = subprocess.run([sys.executable, "-m", "services.cli", "status", "--connect",
+                              router], capture_output=True, text=True, timeout=60)
+    assert info["refused"] == {"cam2": {"future": 1, "stale": 1}}
+    line = next(l for l in res.stdout.splitlines() if " cam1 " in l)
+    assert "refused: cam2 1 future, cam2 1 stale" in line
 
 
 def test_up_stops_everything_when_a_child_dies(tmp_path):

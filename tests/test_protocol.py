@@ -220,7 +220,8 @@ def _bad_matrices():
         ({"frame": 1.5}, "frame: expected an integer"),
         ({"stamp": float("nan")}, "stamp: expected a finite number"),
         ({"sender": ""}, "non-empty string"),
-        ({"schema_version": 1}, r"unsupported schema version 1 \(this build speaks 6\)"),
+        ({"schema_version": 1},
+         rf"unsupported schema version 1 \(this build speaks {SCHEMA_VERSION}\)"),
     ],
 )
 def test_construction_rejects_invalid_fields(change, match):
@@ -253,7 +254,8 @@ def test_wrong_version_is_rejected_first():
     wire["v"] = 1
     del wire["p"]  # the version must be reported, not the missing field
     del wire["k"]  # nor the missing kind, which version 1 did not have
-    with pytest.raises(ProtocolError, match=r"^unsupported schema version 1 \(this build speaks 6\)$"):
+    with pytest.raises(ProtocolError,
+                       match=rf"^unsupported schema version 1 \(this build speaks {SCHEMA_VERSION}\)$"):
         decode(pack(wire))
 
 

@@ -68,7 +68,7 @@ def make_estimates(n: int, seed: int = 2) -> EstimatesMessage:
     a = rng.normal(size=(n, STATE_DIM, STATE_DIM))
     covariance = a @ a.swapaxes(1, 2)  # symmetric only up to rounding
     return EstimatesMessage(
-        sender="cam2", frame=17, cycle_ms=3.25, ids=np.arange(n) + 100,
+        sender="cam2", frame=17, stamp=4.25, cycle_ms=3.25, ids=np.arange(n) + 100,
         global_ids=rng.integers(0, 1 << 40, size=n), x=rng.normal(size=(n, STATE_DIM)),
         P=covariance, measured=rng.random(n) < 0.5, beliefs=rng.dirichlet(np.ones(6), size=n),
     )

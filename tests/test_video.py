@@ -423,3 +423,49 @@ def test_a_video_camera_needs_its_calibration(capsys):
     from services.cli import main
     assert main(["camera", "street-sparse", "--id", "cam1", "--video", "x.avi"]) == 2
     assert "--video needs --calibration" in capsys.readouterr().err
+
+
+@needs(VIDEO, PETS_CAMERA, MODEL)
+def test_two_video_cameras_on_one_mesh_fuse_their_time_shifted_streams(router, tmp_path):
+    """PETS's video split into two streams of alternate frames (3.5 fps each, the
+    second one frame period, 1/7 s, after the first), each played as a live camera by
+    its own agent on one mesh from a common start time: each fuses the other's
+    messages at its own capture times (docs/time.md), and both end up reporting
+    people under shared consensus ids."""
+    import time
+
+    from protocol import decode_estimates, keys
+    from services.mesh import MeshSettings, open_session
+    from test_mesh import ommatidia
+
+    capture = cv2.VideoCapture(str(VIDEO))
+    folders = {"cam1": tmp_path / "even", "cam2": tmp_path / "odd"}
+    for folder in folders.values():
+        folder.mkdir()
+    for k in range(24):
+        ok, image = capture.read()
+        assert ok
+        cv2.imwrite(str(folders["cam1" if k % 2 == 0 else "cam2"] / f"{k:04d}.png"), image)
+    capture.release()
+    received = {"cam1": [], "cam2": []}
+    session = open_session(MeshSettings(connect=(router,)))
+    start = time.time() + 8.0  # both agents are up by then
+    try:
+        for cam in received:
+            session.declare_subscriber(keys.estimates("street-sparse", cam),
+                                       lambda s, cam=cam: received[cam].append(
+                                           decode_estimates(s.payload.to_bytes())))
+        agents = [ommatidia("camera", "street-sparse", "--id", cam, "--video", str(folders[cam]),
+                            "--fps", "3.5", "--start-at", f"{start + (cam == 'cam2') / 7.0:.6f}",
+                            "--calibration", PETS_CAMERA, "--detector", MODEL,
+                            "--connect", router) for cam in received]
+        outputs = [a.communicate(timeout=180) for a in agents]
+    finally:
+        session.close()
+    for agent, (_, err) in zip(agents, outputs):
+        assert agent.returncode == 0, err
+        assert "Traceback" not in err and "dropped" not in err, err
+    shared = ({int(g) for m in received["cam1"] for g in m.global_ids}
+              & {int(g) for m in received["cam2"] for g in m.global_ids})
+    assert received["cam1"] and received["cam2"]
+    assert len(shared) >= 2, (outputs[0][1][-1500:], outputs[1][1][-1500:])
