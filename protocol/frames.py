@@ -53,6 +53,7 @@ estimates   s     sender              str
 control     e     event               str, ``"start"`` or ``"end"``
 \           n     frames              int
 \           r     seed                int
+\           rt    realtime            bool
 pose        s     sender              str
 \           t     time                float64
 \           p     position            bin, 3 x <f8
@@ -223,6 +224,10 @@ class ControlMessage(WireModel):
     """Number of frames in the run."""
     seed: Count
     """Seed of the run, so every participant can log which run it took part in."""
+    realtime: bool = False
+    """The simulator runs on the clock, each camera capturing at its own rate and
+    instants (docs/time.md): the evaluator then scores each frame with every camera's
+    latest estimates by their stamps, not by frame number."""
 
 
 class PoseMessage(WireModel):
@@ -322,6 +327,7 @@ _CONTROL = Layout(
     Scalar("e", "event", str),
     Scalar("n", "frames", int),
     Scalar("r", "seed", int),
+    Scalar("rt", "realtime", bool),
 )
 
 _POSE = Layout(

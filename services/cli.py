@@ -675,7 +675,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--step-timeout", type=float, default=5.0, metavar="S",
                      help="frame-synchronous: seconds to wait for every camera per frame")
     sim.add_argument("--realtime", action="store_true",
-                     help="publish at the site's frame rate without waiting for anyone")
+                     help="run on the clock without waiting for anyone: the pedestrians at "
+                          "the site's frame rate, each camera at its own rate and phase, "
+                          "stamped by its own clock (docs/time.md)")
     sim.add_argument("--mavlink-base-port", type=int, default=None, metavar="P",
                      help="drones' MAVLink ports: ArduPilot style drone i on TCP P + 10 i "
                           "(default 5760; 0 = free ports, printed), PX4 style drone i sends "
@@ -811,10 +813,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help="keep each process's output in DIR/<name>.log (default: a "
                           "temporary folder; a process that dies has its last lines printed)")
     upp.add_argument("--realtime", action="store_true",
-                     help="real time: the simulator publishes at the site's frame rate, "
-                          "each camera's frames stamped by its own clock ([[cameras]] "
-                          "clock_offset_ms, clock_drift_ppm), and the cameras fuse what has "
-                          "arrived at each frame (docs/time.md); static cameras only")
+                     help="real time: the simulator runs on the clock, each camera at its "
+                          "own rate and phase ([[cameras]] rate_hz, phase_ms) and stamped by "
+                          "its own clock (clock_offset_ms, clock_drift_ppm), the cameras "
+                          "fuse what has arrived at each frame, the evaluator scores by "
+                          "stamps (docs/time.md); static cameras only")
     upp.set_defaults(func=cmd_up)
 
     bench = sub.add_parser("bench", help="per-module times next to the paper's, message sizes")

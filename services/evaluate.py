@@ -15,6 +15,7 @@ drones that reported, or every camera of the static baseline.
 
 from __future__ import annotations
 
+import bisect
 import json
 import threading
 import time
@@ -26,6 +27,7 @@ from camera_agent.manager import TrackEstimates
 from drone_agent.viewpoints import DEFAULT_POLICY
 from protocol import (ProtocolError, decode_control, decode_estimates, decode_truth,
                       estimates_origin, keys, tracker_count)
+from sim_bridge.clocks import SAME_INSTANT_S, camera_clocks
 from sim_bridge.publisher import EVALUATOR_ID
 from sim_bridge.site import Site
 
@@ -70,6 +72,7 @@ class MeshEvaluator:
         self.track_bytes = self.track_count = self.dropped = 0
         self.frames: int | None = None
         self.seed = 0
+        self.realtime = False  # the run's control messages say (see _latest_reports)
         self.ended_at: float | None = None
         self.last_report_at = time.monotonic()
         self.complete: set[int] = set()  # frames whose truth and every report are in
@@ -111,7 +114,7 @@ class MeshEvaluator:
         if msg is None:
             return
         with self.lock:
-            self.frames, self.seed = msg.frames, msg.seed
+            self.frames, self.seed, self.realtime = msg.frames, msg.seed, msg.realtime
             if msg.event == "end":
                 self.ended_at = time.monotonic()
             self.lock.notify_all()
@@ -171,9 +174,11 @@ class MeshEvaluator:
         classes = self.site.classifier_params().classes
         if classifiers:
             self.classification = ClassificationAccumulator(classifiers)
+        latest = self._latest_reports() if self.realtime else None
         for k in sorted(self.truth):
             reports = self.reports.get(k, {})
-            decoded = {c: self._report(reports.get(c)) for c in self.cameras}
+            decoded = ({c: self._report(reports.get(c)) for c in self.cameras} if latest is None
+                       else {c: latest(c, self.truth[k].time) for c in self.cameras})
             # Drones that flew this frame join the network's ground-plane tracks, as in
             # `ommatidia run --drones` (the image plane is the static cameras').
             decoded.update({d: self._report(reports[d]) for d in self.drones if d in reports})
@@ -189,6 +194,31 @@ class MeshEvaluator:
                 views[c] = (e.x[:, :2], beliefs)
             truth = self.truth[k]
             self.classification.add(truth.time, truth.positions[:, :2], truth.classes, views)
+
+    def _latest_reports(self):
+        """Real time (docs/time.md): each camera's frames are its own captures, numbered
+        and timed by it, not the pedestrians' frames.  Returns a function giving camera
+        ``c``'s report at true time T as ``ommatidia run --realtime`` scores it: its
+        latest estimates captured by then, by its own clock, predicted to that instant
+        with its trackers' motion model (none before its first report)."""
+        clocks, config = camera_clocks(self.site), self.site.tracker_config()
+        timeline: dict[str, tuple[list[float], list]] = {}
+        for c in self.cameras:
+            msgs = [m for m in (self._guard("estimates", decode_estimates, r[c])
+                                for _, r in sorted(self.reports.items()) if c in r)
+                    if m is not None]
+            msgs.sort(key=lambda m: m.stamp)
+            timeline[c] = ([m.stamp for m in msgs], msgs)
+            self.cycle_ms.extend(m.cycle_ms for m in msgs)
+
+        def latest(c: str, true_time: float) -> tuple[TrackEstimates, np.ndarray]:
+            stamps, msgs = timeline[c]
+            now = clocks[c].read(true_time)
+            i = bisect.bisect_right(stamps, now + SAME_INSTANT_S) - 1
+            if i < 0:
+                return _empty(), np.zeros((0, 0))
+            return _estimates(msgs[i]).predicted(now - msgs[i].stamp, config), msgs[i].beliefs
+        return latest
 
     def run(self, stop: Stop | None = None, idle_timeout_s: float | None = None) -> RunRecord:
         stop = stop or Stop()

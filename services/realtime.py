@@ -8,7 +8,8 @@ link's delay with jitter (``[mesh] delay_ms``, ``jitter_ms``); a camera fuses, a
 capture, the messages that have arrived since its previous one
 (:meth:`camera_agent.manager.CameraTracker.fuse` brings them to its capture time).  The
 pedestrians walk at the site's frame rate, as in `ommatidia run`; a capture between
-two of their frames sees them interpolated (:func:`between`).  The network is scored
+two of their frames sees them interpolated (:func:`sim_bridge.world.between`).  The
+network is scored
 at the site's frames: each camera's latest estimates, predicted from its capture time to
 the frame's instant as its own clock reads it, so that a camera's clock error and the
 age of what it knows cost what they would cost a consumer of its estimates.
@@ -31,10 +32,9 @@ import numpy as np
 from camera_agent.manager import CameraTracker, TrackEstimates
 from camera_agent.tracks import TrackerConfig
 from protocol import decode, encode
-from sim_bridge.clocks import SAME_INSTANT_S, CameraClock, camera_clocks
+from sim_bridge.clocks import SAME_INSTANT_S, CameraClock, camera_clocks, capture_schedule
 from sim_bridge.site import Site
-from sim_bridge.walkers import GroundTruth
-from sim_bridge.world import World
+from sim_bridge.world import World, between
 
 from .evaluator import Evaluator
 from .pipeline import RunRecord, _timing_summary
@@ -84,30 +84,6 @@ class RealTime:
                 "aligned": self.align_time}
 
 
-def between(a: GroundTruth, b: GroundTruth, f: float) -> GroundTruth:
-    """The pedestrians a fraction ``f`` of the way from frame ``a`` to frame ``b``:
-    those in both linearly interpolated, those in one only taken from the nearer."""
-    if f <= SAME_INSTANT_S:
-        return a
-    both, ia, ib = np.intersect1d(a.ids, b.ids, return_indices=True)
-    near = a if f < 0.5 else b
-    only = np.flatnonzero(~np.isin(near.ids, both))
-
-    def mix(name: str) -> np.ndarray:
-        va, vb = getattr(a, name), getattr(b, name)
-        return np.concatenate([(1 - f) * va[ia] + f * vb[ib], getattr(near, name)[only]])
-
-    def pick(name: str) -> np.ndarray:
-        return np.concatenate([getattr(near, name)[ia if near is a else ib],
-                               getattr(near, name)[only]])
-
-    return GroundTruth(frame=a.frame, time=(1 - f) * a.time + f * b.time,
-                       ids=np.concatenate([both, near.ids[only]]),
-                       positions=mix("positions"), velocities=mix("velocities"),
-                       headings=pick("headings"), radii=pick("radii"),
-                       heights=pick("heights"), classes=pick("classes"))
-
-
 @dataclass
 class _Link:
     """Messages on their way to one camera: (arrival, sent, bytes), in sending order."""
@@ -143,8 +119,8 @@ def run_realtime(site: Site, seed: int = 0, frames: int | None = None,
     dt = 1.0 / site.frame_rate_hz
     truths = [world.advance()]
     start = truths[0].time
-    captures = sorted((float(tau), c) for c in cams
-                      for tau in timing.clocks[c].captures(start, start + (world.frames - 1) * dt))
+    captures = capture_schedule({c: timing.clocks[c] for c in cams}, start,
+                                start + (world.frames - 1) * dt)
     counts = dict.fromkeys(cams, 0)
     ages: list[float] = []
     sent_bytes = sent_trackers = 0

@@ -39,3 +39,11 @@ def camera_clocks(site: Site) -> dict[str, CameraClock]:
     return {c.id: CameraClock(c.rate_hz or site.frame_rate_hz, c.phase_ms / 1e3,
                               c.clock_offset_ms / 1e3, c.clock_drift_ppm * 1e-6)
             for c in site.cameras}
+
+
+def capture_schedule(clocks: dict[str, CameraClock], start: float, end: float
+                     ) -> list[tuple[float, str]]:
+    """Every camera's captures in [start, end] as (true time, camera id), in time order
+    (cameras capturing at one instant in id order)."""
+    return sorted((float(tau), cam) for cam, clock in clocks.items()
+                  for tau in clock.captures(start, end))

@@ -7,11 +7,10 @@ makes a run over the mesh reproduce `ommatidia run` exactly.  "Live" is the agen
 liveliness token: a dead agent is waited for no longer (it stalls nobody), one
 that comes back is waited for again, and while no camera is alive at all (the router is
 down: every token vanishes) the sequence holds until the mesh is back.  With
-``realtime`` it publishes at the site's frame rate whatever the agents do, each static
-camera's frames stamped by that camera's own clock (:mod:`sim_bridge.clocks`: the site's
-``clock_offset_ms`` and ``clock_drift_ppm``; docs/time.md).  Per-camera rates and phases
-are the in-process real-time world's (``services.realtime``): here every camera
-captures at the site's frame rate.
+``realtime`` it runs on the clock whatever the agents do (:class:`_OnTheClock`): the
+pedestrians at the site's frame rate, each static camera at its own rate and phase,
+its frames numbered by its own captures and stamped by its own clock
+(:mod:`sim_bridge.clocks`; docs/time.md).
 
 With ``mavlink`` it also plays every drone's autopilot (:class:`sim_bridge.autopilot.Fleet`:
 a MAVLink endpoint per drone, flying in real time, its state estimate's errors drawn
@@ -26,6 +25,7 @@ come faster than the site's frame rate, since the vehicles' clock is the wall cl
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import threading
 import time
@@ -39,9 +39,9 @@ from protocol import (ControlMessage, ProtocolError, SensorMessage, TruthMessage
 from services.mesh import MeshError, MeshSettings, Stop, open_session, say
 
 from .autopilot import Fleet as AutopilotFleet
-from .clocks import camera_clocks
+from .clocks import SAME_INSTANT_S, camera_clocks, capture_schedule
 from .site import Site
-from .world import World
+from .world import World, between
 
 EVALUATOR_ID = "evaluator"
 #: Longest wait, once every agent is live, for its sensor subscription to reach the sim.
@@ -158,6 +158,57 @@ def _report_flight(autopilots: AutopilotFleet) -> None:
         say(f"sim: {drone}: geofence breaches {st.breaches}, clamped setpoints {st.clamped}, "
             f"refused setpoints {st.refused_setpoints}, rejected commands "
             f"{st.rejected_commands}")
+
+
+class _OnTheClock:
+    """Real time: the pedestrians' frames at the site's frame rate and every static
+    camera's frames at its own capture instants (:mod:`sim_bridge.clocks`: its rate,
+    phase, clock offset and drift), each published when its time comes on the wall
+    clock, numbered by the camera's own captures and stamped by its clock; a capture
+    between two pedestrian frames sees them interpolated
+    (:func:`sim_bridge.world.between`), as in the in-process real-time world
+    (``services.realtime``).  Drones' frames go with the pedestrians' (their vehicles
+    fly in real time anyway)."""
+
+    def __init__(self, world: World, clocks, pubs):
+        self.world, self.clocks, self.pubs = world, clocks, pubs
+        self.period = 1.0 / world.site.frame_rate_hz
+        self.truths: list = []
+        self.captures: list[tuple[float, str]] = []
+        self.counts = dict.fromkeys(clocks, 0)
+        self.wall_start = self.first = 0.0
+
+    def frame(self, pub_truth, rendered: dict, estimated: dict, stop: Stop) -> None:
+        """The next pedestrian frame, and the captures up to it, each on time."""
+        truth = self.world.advance()
+        if not self.truths:
+            end = truth.time + (self.world.frames - 1) * self.period
+            self.captures = capture_schedule(self.clocks, truth.time, end)
+            self.wall_start, self.first = time.monotonic(), truth.time
+        self.truths = [*self.truths[-1:], truth]
+        self._publish_captures(truth.time - SAME_INSTANT_S, stop)
+        self._wait_until(truth.time)
+        pub_truth.put(encode_truth(truth_message(truth)))
+        self._publish_captures(truth.time + SAME_INSTANT_S, stop)
+        for d, cam in rendered.items():
+            self.pubs[d].put(encode_sensor(sensor_message(self.world.sense(d, truth, cam),
+                                                          estimated.get(d))))
+
+    def _publish_captures(self, until: float, stop: Stop) -> None:
+        """Every static camera's captures up to true time ``until``."""
+        earlier, truth = self.truths[0], self.truths[-1]
+        while self.captures and self.captures[0][0] <= until and not stop:
+            tau, cam = self.captures.pop(0)
+            self._wait_until(tau)
+            seen = (truth if abs(tau - truth.time) <= SAME_INSTANT_S
+                    else between(earlier, truth, (tau - earlier.time) / self.period))
+            sensed = dataclasses.replace(self.world.sense(cam, seen), frame=self.counts[cam])
+            self.counts[cam] += 1
+            self.pubs[cam].put(encode_sensor(sensor_message(sensed, None,
+                                                            self.clocks[cam].read(tau))))
+
+    def _wait_until(self, true_time: float) -> None:
+        time.sleep(max(0.0, self.wall_start + true_time - self.first - time.monotonic()))
 
 
 def _drone_cameras(site: Site, autopilots: AutopilotFleet | None) -> tuple[dict, dict]:
@@ -281,29 +332,27 @@ def _serve(site, world, name, cams, settings, wait_agents_s, step_timeout_s, rea
             say(f"sim: {', '.join(sorted(deaf))} up but not subscribed to its sensor frames "
                 f"after {SUBSCRIBERS_WAIT_S:.0f} s; starting anyway")
         pub_control.put(encode_control(ControlMessage(event="start", frames=world.frames,
-                                                      seed=seed)))
+                                                      seed=seed, realtime=realtime)))
         period = 1.0 / site.frame_rate_hz
-        clocks = camera_clocks(site)
+        on_the_clock = _OnTheClock(world, camera_clocks(site), pubs) if realtime else None
         for k in range(world.frames):
             if stop:
                 break
             _wait_for_the_mesh(changed, gone, set(cams), stop, wait_agents_s, f"frame {k}")
             started = time.monotonic()
             rendered, estimated = _drone_cameras(site, autopilots)
+            if on_the_clock is not None:
+                on_the_clock.frame(pub_truth, rendered, estimated, stop)
+                continue
             truth, sensed = world.step(rendered)
-            # in real time each static camera stamps its frames with its own clock
-            frames_out = {c: encode_sensor(sensor_message(
-                f, estimated.get(c), clocks[c].read(f.time) if realtime and c in clocks else None))
-                for c, f in sensed.items()}
+            frames_out = {c: encode_sensor(sensor_message(f, estimated.get(c)))
+                          for c, f in sensed.items()}
             with changed:
                 waiting_for = live()
             published = time.monotonic()
             pub_truth.put(encode_truth(truth_message(truth)))
             for c, data in frames_out.items():
                 pubs[c].put(data)
-            if realtime:
-                time.sleep(max(0.0, period - (time.monotonic() - started)))
-                continue
             late = _await_reports(
                 changed, lambda: (waiting_for & live()) - reported.get(k, set()),
                 step_timeout_s, stop, None if k == 0 else in_step,
@@ -321,7 +370,7 @@ def _serve(site, world, name, cams, settings, wait_agents_s, step_timeout_s, rea
                 time.sleep(max(0.0, period - (time.monotonic() - started)))
         _wait_for_the_mesh(changed, gone, {EVALUATOR_ID}, stop, wait_agents_s, "the end")
         pub_control.put(encode_control(ControlMessage(event="end", frames=world.frames,
-                                                      seed=seed)))
+                                                      seed=seed, realtime=realtime)))
         time.sleep(0.2)  # let the end message leave before the session closes
         if latencies:
             ms = 1e3 * np.asarray(latencies)

@@ -16,11 +16,12 @@ import numpy as np
 
 from camera_agent.geometry import PinholeCamera
 
+from .clocks import SAME_INSTANT_S
 from .sensor import AppearanceModel, CameraSensor, SensorFrame
 from .site import Site
 from .walkers import GroundTruth, make_pedestrians
 
-__all__ = ["GroundTruth", "World"]
+__all__ = ["GroundTruth", "World", "between"]
 
 
 class World:
@@ -71,7 +72,7 @@ class World:
         truth = self.advance()
         sensed = {cid: self.sense(cid, truth) for cid in self.sensors}
         for d, cam in (drone_cameras or {}).items():
-            sensed[d] = self.drone_sensors[d].observe(truth, cam)
+            sensed[d] = self.sense(d, truth, cam)
         return truth, sensed
 
     def advance(self) -> GroundTruth:
@@ -80,12 +81,39 @@ class World:
         self.frame += 1
         return self.pedestrians.step()
 
-    def sense(self, camera_id: str, truth: GroundTruth) -> SensorFrame:
-        """What static camera ``camera_id`` detects of ``truth`` (one draw of its
-        sensor's noise)."""
-        return self.sensors[camera_id].observe(truth)
+    def sense(self, camera_id: str, truth: GroundTruth,
+              camera: PinholeCamera | None = None) -> SensorFrame:
+        """What static camera or flying drone ``camera_id`` detects of ``truth`` (one
+        draw of its sensor's noise); a drone's from ``camera``, where it is."""
+        if camera_id in self.sensors:
+            return self.sensors[camera_id].observe(truth)
+        return self.drone_sensors[camera_id].observe(truth, camera)
 
     def __iter__(self) -> Iterator[tuple[GroundTruth, dict[str, SensorFrame]]]:
         """The remaining frames up to ``frames``."""
         while self.frame < self.frames:
             yield self.step()
+
+
+def between(a: GroundTruth, b: GroundTruth, f: float) -> GroundTruth:
+    """The pedestrians a fraction ``f`` of the way from frame ``a`` to frame ``b``:
+    those in both linearly interpolated, those in one only taken from the nearer."""
+    if f <= SAME_INSTANT_S:
+        return a
+    both, ia, ib = np.intersect1d(a.ids, b.ids, return_indices=True)
+    near = a if f < 0.5 else b
+    only = np.flatnonzero(~np.isin(near.ids, both))
+
+    def mix(name: str) -> np.ndarray:
+        va, vb = getattr(a, name), getattr(b, name)
+        return np.concatenate([(1 - f) * va[ia] + f * vb[ib], getattr(near, name)[only]])
+
+    def pick(name: str) -> np.ndarray:
+        return np.concatenate([getattr(near, name)[ia if near is a else ib],
+                               getattr(near, name)[only]])
+
+    return GroundTruth(frame=a.frame, time=(1 - f) * a.time + f * b.time,
+                       ids=np.concatenate([both, near.ids[only]]),
+                       positions=mix("positions"), velocities=mix("velocities"),
+                       headings=pick("headings"), radii=pick("radii"),
+                       heights=pick("heights"), classes=pick("classes"))

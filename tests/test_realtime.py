@@ -14,10 +14,10 @@ from camera_agent.manager import CameraTracker
 from camera_agent.tracks import TrackerConfig
 from protocol import TrackerMessage
 from services.pipeline import run_scene
-from services.realtime import RealTime, between, run_realtime
+from services.realtime import RealTime, run_realtime
 from sim_bridge.clocks import CameraClock
 from sim_bridge.site import load_site
-from sim_bridge.world import World
+from sim_bridge.world import World, between
 from site_files import assert_site_error, street_variant
 
 ACCEL, SHAPE = 1.0, 0.01
@@ -254,25 +254,33 @@ def test_refused_messages_read_as_one_line():
 
 
 def test_up_in_real_time_over_jittery_links_tracks(tmp_path):
-    """`up --realtime` with delayed, jittery links and a camera whose clock is 20 ms
-    ahead: separate processes on the clock, each fusing what has arrived; the run
-    completes and tracks (a floor, not a figure: real time on a loaded machine)."""
+    """`up --realtime` with delayed, jittery links, a camera whose clock is 20 ms ahead
+    and one capturing at 10 Hz 30 ms after the others: separate processes on the clock,
+    each fusing what has arrived, scored by the estimates' stamps; the run completes,
+    the fast camera observed about 2.5 times as many frames, and the network tracks (a
+    floor, not a figure: real time on a loaded machine)."""
     import json
+    import re
     import subprocess
     import sys
+    timing = {"cam1": "clock_offset_ms = 20.0\n", "cam2": "rate_hz = 10.0\nphase_ms = 30.0\n"}
     cameras = "".join(
         f'[[cameras]]\nid = "{c.id}"\nposition = {list(c.position)}\nyaw_deg = {c.yaw_deg}\n'
         f'pitch_deg = {c.pitch_deg}\nwidth = {c.width}\nheight = {c.height}\n'
-        f'hfov_deg = {c.hfov_deg}\nclock_offset_ms = {20.0 if c.id == "cam2" else 0.0}\n'
+        f'hfov_deg = {c.hfov_deg}\n{timing.get(c.id, "")}'
         for c in load_site("street-sparse").cameras)
     site = tmp_path / "rt.toml"
     site.write_text('base = "street-sparse"\n' + cameras)
-    assert load_site(site).cameras[1].clock_offset_ms == 20.0
-    out = tmp_path / "rt.json"
+    assert load_site(site).cameras[1].rate_hz == 10.0
+    out, logs = tmp_path / "rt.json", tmp_path / "logs"
     done = subprocess.run([sys.executable, "-m", "services.cli", "up", str(site), "--realtime",
                            "--frames", "24", "--delay-ms", "50", "--jitter-ms", "10",
-                           "--json", str(out)], capture_output=True, text=True, timeout=300)
+                           "--json", str(out), "--logs", str(logs)],
+                          capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     data = json.loads(out.read_text())
     assert data["frames"] == 24
     assert data["tracking"]["ground_plane"]["mota"] > 50
+    last = {cam: int(re.search(r"done at frame (\d+)", (logs / f"{cam}.log").read_text())[1])
+            for cam in ("cam1", "cam2")}
+    assert last["cam1"] <= 23 and last["cam2"] >= 50
