@@ -3,7 +3,7 @@
 What the simulator's sensor gives a :class:`camera_agent.manager.CameraTracker`, a live
 camera has to compute: this module reads frames (a video file, a folder of images, or an
 RTSP/HTTP stream through OpenCV), finds people in them (an ONNX detector run by
-onnxruntime, or OpenCV's HOG) and describes each box (an HSV colour histogram, or an
+onnxruntime) and describes each box (an HSV colour histogram, or an
 ONNX re-identification network).  Each part checks its file when it is built, so a bad
 path is one :class:`VideoError` naming it, before any frame is processed.
 
@@ -274,34 +274,6 @@ class OnnxDetector:
             kept = np.sort(np.asarray(kept, dtype=int).reshape(-1))
             xyxy, score = xyxy[kept], score[kept]
         return xyxy, score
-
-
-class HogDetector:
-    """OpenCV's HOG + linear SVM people detector (Dalal-Triggs), for when no model file
-    is at hand.  Slower and less complete than the ONNX detector (on PETS about 170 ms a
-    frame at recall 0.5), and gone from OpenCV 5, which moved it out of the main
-    modules: there it is a :class:`VideoError` asking for a model.  Its windows have a
-    margin of about an eighth of their size around the person on each side, which the
-    returned boxes drop so that they fit the body as ground-truth boxes do."""
-
-    MARGIN = (0.125, 0.1)  # fraction of the window's width and height on each side
-
-    def __init__(self, score_threshold: float = 0.3):
-        if not hasattr(cv2, "HOGDescriptor"):
-            raise VideoError(f"hog: OpenCV {cv2.__version__} has no HOG people detector; "
-                             f"give an ONNX detector model instead")
-        self.hog = cv2.HOGDescriptor()
-        self.hog.setSVMDetector(cv2.HOGDescriptor_getDefaultPeopleDetector())
-        self.score_threshold = score_threshold
-
-    def detect(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        rects, weights = self.hog.detectMultiScale(image, winStride=(8, 8), scale=1.05)
-        rects = np.asarray(rects, dtype=float).reshape(-1, 4)
-        scores = np.asarray(weights, dtype=float).reshape(-1)
-        keep = scores >= self.score_threshold
-        x, y, w, h = rects[keep].T
-        mx, my = self.MARGIN[0] * w, self.MARGIN[1] * h
-        return np.stack([x + mx, y + my, x + w - mx, y + h - my], axis=1), scores[keep]
 
 
 class FeatureExtractor(Protocol):

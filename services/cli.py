@@ -71,11 +71,19 @@ def metrics_table(rec: RunRecord) -> str:
     c = rec.classification
     if c:
         percent = lambda v: "-" if v is None else f"{v:.1f} %"  # noqa: E731
-        when = ("not everybody" if c["time_to_all_s"] is None
-                else f"everybody by {c['time_to_all_s']:.1f} s")
+        when = ("never everybody right at once" if c["time_to_all_s"] is None
+                else f"everybody right from {c['time_to_all_s']:.1f} s")
         who = "static baseline" if c["policy"] == "static" else f"{c['policy']} drones"
-        lines.append(f"classification ({who}): TC {percent(c['tc'])}, "
-                     f"P {percent(c['p'])}, {when}")
+        lines.append(f"classification ({who}), at the last frame: TC {percent(c['tc'])} of "
+                     f"the trackers classified (belief > 0.95), P {percent(c['p'])} classified "
+                     f"with their person's class; {when}")
+    if rec.drones:
+        d = rec.drones
+        lines.append(f"drones: {len(d['estimate_error_m'])} flew, MPC median "
+                     f"{d['mpc_median_ms']:.1f} ms (p95 {d['mpc_p95_ms']:.1f}), "
+                     f"{d['geofence_breaches']} geofence breaches; "
+                     + ", ".join(f"{k} {v:.1f} m from its viewpoint at the end"
+                                 for k, v in d["distance_to_viewpoint_m"].items()))
     t = rec.timing_ms
     lines.append(f"time: {t['total'] / 1e3:.1f} s total, camera cycle {t['camera_cycle']:.2f} ms, "
                  f"{rec.message_bytes['bytes_per_tracker']:.0f} bytes per tracker per message")
@@ -109,7 +117,6 @@ def show_and_save(rec, table: str, json_path: str | None) -> None:
               file=sys.stderr)
     print(table)
     if json_path:
-        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         Path(json_path).write_text(json.dumps(rec.summary(), indent=2))
         print(f"metrics: {json_path}")
 
@@ -146,12 +153,25 @@ def emit(rec: RunRecord, args: argparse.Namespace, label: str) -> int:
         print(f"tracks and ground truth: {args.out}/")
     if getattr(args, "plot", "none") != "none":
         from .plots import birds_eye
-        plot = Path(args.plot or (Path(args.out or ".") /
-                                  f"{rec.site.name}_{rec.mode}_seed{rec.seed}.png"))
+        plot = Path(args.plot or (Path(args.out or ".") / f"{run_name(rec)}.png"))
         birds_eye(rec.site, rec.truth_rows, rec.network_rows, plot, label,
-                  getattr(args, "trail_s", DEFAULT_TRAIL_S))
+                  getattr(args, "trail_s", DEFAULT_TRAIL_S), rec.drone_rows)
         print(f"bird's-eye view: {plot}")
     return 130 if rec.interrupted else 0
+
+
+def run_name(rec: RunRecord) -> str:
+    """What was run, as a file name: scene, mode, seed, and the drones and their policy,
+    the static baseline or real time when they were part of it, so that no run's
+    picture overwrites another's."""
+    name = f"{rec.site.name}_{rec.mode}_seed{rec.seed}"
+    if rec.drones:
+        name += f"_{len(rec.drones['estimate_error_m'])}drones"
+    if rec.classification:
+        name += f"_{rec.classification.get('policy', 'policy')}"
+    if rec.realtime:
+        name += "_realtime"
+    return name
 
 
 def _check_drones(site, count: int) -> None:
@@ -463,7 +483,6 @@ def cmd_replay(args: argparse.Namespace) -> int:
           f"their annotated positions; graph: " + ", ".join(
               f"{c}-{n}" for c, ns in rec.graph.items() for n in ns if c < n) or "no edges")
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(rec.summary(), indent=2))
         print(f"metrics: {args.json}")
     return 0
@@ -529,17 +548,41 @@ def _float_where(accept, what: str):
 
 
 _positive_float = _float_where(lambda v: v > 0, "a positive number")
+_non_negative_float = _float_where(lambda v: v >= 0, "a number >= 0")
 
 
 def _start_time(text: str) -> float:
     """--start-at: seconds since the Unix epoch, or "now"."""
     return time.time() if text == "now" else _float_where(
         lambda v: v > 0, "seconds since the Unix epoch or 'now'")(text)
-_non_negative_float = _float_where(lambda v: v >= 0, "a number >= 0")
+
+
+class _HelpWithDefaults(argparse.HelpFormatter):
+    """Help that says each option's default, where its text does not already."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if (not action.option_strings or "default" in text or action.default is None
+                or action.default is False or action.default == argparse.SUPPRESS):
+            return text
+        return text + " (default: %(default)s)"
+
+
+class _Parser(argparse.ArgumentParser):
+    """The command line's parser (subcommands inherit it): defaults in --help, and a
+    bad flag as one line that says what is wrong and where the help is, not the whole
+    usage."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", _HelpWithDefaults)
+        super().__init__(*args, **kwargs)
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="ommatidia",
         description="Hybrid camera networks: distributed multi-target tracking.")
     sub = parser.add_subparsers(dest="command")
@@ -568,12 +611,11 @@ def build_parser() -> argparse.ArgumentParser:
                        help="the camera's calibration, to put the detections on the ground "
                             "plane: a Tsai XML file (PETS 2009's View_001.xml) or "
                             "INTRINSIC,EXTRINSIC OpenCV files (metres)")
-        p.add_argument("--detector", default="hog", metavar="MODEL",
+        p.add_argument("--detector", metavar="MODEL",
                        help="person detector: an SSD ONNX model (as the shared "
-                            "ssdlite_mobilenet_v2_coco.onnx) or 'hog', OpenCV's HOG (default)")
+                            "ssdlite_mobilenet_v2_coco.onnx)")
         p.add_argument("--score-threshold", type=float, default=None, metavar="S",
-                       help="least detection score kept (default: the detector's, "
-                            "0.2 for an ONNX model, 0.3 for HOG)")
+                       help="least detection score kept (default: the detector's, 0.2)")
         p.add_argument("--tiles", type=_tiles, default=(2, 1), metavar="CxR",
                        help="an ONNX detector runs on C x R overlapping tiles of the frame, "
                             "where small people are better found (default 2x1)")
@@ -587,8 +629,12 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="run the whole pipeline in one process and score it")
     run.add_argument("scene", nargs="?", default=DEFAULT_SCENE,
                      help=f"built-in scene name or site file (default {DEFAULT_SCENE})")
-    run.add_argument("--mode", choices=MODES, default="collaborative")
-    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--mode", choices=MODES, default="collaborative",
+                     help="collaborative: each camera fuses its graph neighbours' messages "
+                          "(the paper's network); single-view: no communication; "
+                          "centralized: one filter fed by every camera, the upper bound")
+    run.add_argument("--seed", type=int, default=0,
+                     help="the world's seed (walkers, sensor noise): a run repeats")
     run.add_argument("--frames", type=_positive, default=None,
                      help="number of frames (default: the site's)")
     run.add_argument("--json", metavar="PATH", help="write the metrics as JSON")
@@ -980,12 +1026,28 @@ def _attach_dashed_values(argv: list[str]) -> list[str]:
     return out
 
 
+def _missing_output_folder(args: argparse.Namespace) -> str | None:
+    """An output file (--json, --plot, --output) whose folder does not exist, said
+    before the run rather than made silently or found missing after it."""
+    for flag in ("json", "plot", "output"):
+        value = getattr(args, flag, None)
+        if value and value != "none" and not Path(value).parent.is_dir():
+            return (f"--{flag} {value}: no folder {Path(value).parent} (make it first, "
+                    "or write elsewhere)")
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     argv = _attach_dashed_values(list(sys.argv[1:] if argv is None else argv))
     args = parser.parse_args(argv)
     if args.command is None:
-        args = parser.parse_args(["run", *argv])
+        parser.print_help()
+        return 0
+    missing = _missing_output_folder(args)
+    if missing:
+        print(f"ommatidia: {missing}", file=sys.stderr)
+        return 2
     try:
         return args.func(args)
     except SiteError as err:

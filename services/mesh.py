@@ -210,9 +210,14 @@ def open_session(settings: MeshSettings):
     try:
         return zenoh.open(zenoh.Config.from_json5(json.dumps(settings.zenoh_config())))
     except Exception as err:  # zenoh raises ZError; say where we tried and why
+        reason = str(err).split("  at /")[0].strip()  # not Zenoh's Rust source location
+        if settings.mode == "client" and "Unable to connect" in reason:
+            raise MeshError(f"cannot join the mesh: no router at "
+                            f"{', '.join(settings.connect)}; start one with `ommatidia "
+                            "router` or point --connect at it") from None
         raise MeshError(f"cannot join the mesh as {settings.mode} "
                         f"(connect {', '.join(settings.connect) or '-'}, "
-                        f"listen {', '.join(settings.listen) or '-'}): {err}") from None
+                        f"listen {', '.join(settings.listen) or '-'}): {reason}") from None
 
 
 def router_config(listen: str, config_file: str | None = None, tls: str | None = None,

@@ -46,6 +46,7 @@ class RunRecord:
     drones: dict = field(default_factory=dict)  # flight figures when drones flew
     classification: dict = field(default_factory=dict)  # TC / P when cameras classified
     realtime: dict = field(default_factory=dict)  # timing and message ages in real time
+    drone_rows: list[tuple] = field(default_factory=list)  # (frame, drone, x, y), truly
 
     def unseen(self) -> dict | None:
         """On a site that replays a trajectory file, who of the people this run had
@@ -160,6 +161,7 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
                     fleet.viewpoints.update(perception.decide(fleet.poses(), estimates))
             t2 = time.perf_counter()
             evaluator.add(k, truth, {c: sensed[c].camera for c in cam_ids}, estimates, reporters)
+            rec.drone_rows.extend((k, d, *sensed[d].camera.position[:2]) for d in drone_ids)
             if perception is not None:
                 perception.score(truth, estimates)
             t3 = time.perf_counter()

@@ -4,7 +4,9 @@ seconds of the ground truth and of the network's tracks (coloured by consensus i
 Only a trailing window is drawn (:data:`DEFAULT_TRAIL_S`): a dense run's every path at
 once (50 people over 700 frames) is a solid tangle.  Each trail fades from old to new,
 and the last frame is marked: people as grey circles, tracks as diamonds in their
-consensus id's colour, so a track far from every circle is a runaway tracker."""
+consensus id's colour, so a track far from every circle is a runaway tracker; that
+frame's errors in red (a person no track covers, a track that covers nobody, as the
+ground-plane score counts them); drones as their dashed paths ending in a triangle."""
 
 from __future__ import annotations
 
@@ -13,6 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from sim_bridge.site import Site
+
+from .metrics import GROUND_GATE_M
 
 DEFAULT_TRAIL_S = 10.0
 """Seconds of trail drawn by default: long enough to show where a person or a track came
@@ -75,10 +79,28 @@ def window_label(start: int, last: int, frame_rate_hz: float, everything: bool) 
     return f"last {seconds} (frames {start}-{last})"
 
 
+def frame_errors(people_xy: np.ndarray, tracks_xy: np.ndarray, gate_m: float = GROUND_GATE_M
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Which people (n,) no track covers and which tracks (m,) cover nobody at one frame:
+    the misses and false tracks of the ground-plane score (one-to-one within the
+    ``gate_m`` metre gate, :class:`services.metrics.GroundPlaneAccumulator`)."""
+    from scipy.optimize import linear_sum_assignment
+    missed = np.ones(len(people_xy), dtype=bool)
+    false = np.ones(len(tracks_xy), dtype=bool)
+    if len(people_xy) and len(tracks_xy):
+        d = np.linalg.norm(people_xy[:, None] - tracks_xy[None], axis=2)
+        r, c = linear_sum_assignment(np.where(d <= gate_m, d, 1e6))
+        ok = d[r, c] <= gate_m
+        missed[r[ok]], false[c[ok]] = False, False
+    return missed, false
+
+
 def birds_eye(site: Site, truth_rows: list[tuple], track_rows: list[tuple], path: Path,
-              title: str, trail_s: float = DEFAULT_TRAIL_S) -> Path:
+              title: str, trail_s: float = DEFAULT_TRAIL_S,
+              drone_rows: list[tuple] = ()) -> Path:
     """Write the PNG of the last ``trail_s`` seconds (``math.inf``: every frame) and
-    return its path."""
+    return its path.  ``drone_rows``: (frame, drone, x, y) where each drone truly was,
+    drawn as a dashed path ending in a triangle."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -105,7 +127,8 @@ def birds_eye(site: Site, truth_rows: list[tuple], track_rows: list[tuple], path
         ax.plot(*cam.position[:2], "s", color="tab:blue")
         ax.annotate(cam_id, cam.position[:2], textcoords="offset points", xytext=(4, 4))
 
-    frames = np.array([r[0] for r in truth_rows] + [r[0] for r in track_rows], dtype=np.int64)
+    frames = np.array([r[0] for rows in (truth_rows, track_rows, drone_rows) for r in rows],
+                      dtype=np.int64)
     rate = site.frame_rate_hz
     start = trail_start(frames, rate, trail_s)
     last = int(frames.max()) if len(frames) else 0
@@ -131,15 +154,29 @@ def birds_eye(site: Site, truth_rows: list[tuple], track_rows: list[tuple], path
     now_ids, now_xy = positions_at(track_rows, last)
     ax.scatter(now_xy[:, 0], now_xy[:, 1], s=30, marker="D", c=colours(now_ids, False),
                edgecolors="black", linewidths=0.5, zorder=4)
+    missed, false = frame_errors(people_xy, now_xy)
+    ax.scatter(people_xy[missed, 0], people_xy[missed, 1], s=140, marker="x", c="red",
+               linewidths=2.0, zorder=5)
+    ax.scatter(now_xy[false, 0], now_xy[false, 1], s=130, marker="D", facecolors="none",
+               edgecolors="red", linewidths=1.8, zorder=5)
+    for drone in sorted({r[1] for r in drone_rows}):
+        path_xy = np.array([(r[2], r[3]) for r in drone_rows
+                            if r[1] == drone and r[0] >= start]).reshape(-1, 2)
+        if len(path_xy):
+            ax.plot(path_xy[:, 0], path_xy[:, 1], "--", color="black", lw=1.2, zorder=4)
+            ax.plot(*path_xy[-1], "^", color="black", ms=11, zorder=6)
+            ax.annotate(drone, path_xy[-1], textcoords="offset points", xytext=(6, -10))
     ax.set_xlim(b.x_min - 5, b.x_max + 5)
     ax.set_ylim(b.y_min - 5, b.y_max + 5)
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     window = window_label(start, last, rate, len(frames) == 0 or start == frames.min())
-    ax.set_title(f"{title}: {window}\n(grey: ground truth, circles at frame {last}; colour: "
+    ax.set_title(f"{title}: {window}\ngrey: ground truth, circles at frame {last}; colour: "
                  f"network tracks by consensus id, diamonds at frame {last}; trails fade "
-                 f"from old to new)")
+                 f"from old to new\nred at frame {last}: x {int(missed.sum())} people "
+                 f"missed, diamond {int(false.sum())} false tracks ({GROUND_GATE_M:g} m gate)"
+                 + ("; black: the drones' paths" if len(drone_rows) else ""), fontsize=10)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()

@@ -277,7 +277,8 @@ def _up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | 
         else:
             sim_args += ["--no-drones"]
         mesh.start("sim", *sim_args)
-        say(f"up: router on {mesh.endpoint}{' (mutual TLS)' if mesh.tls else ''}, "
+        say(f"up: router on {mesh.endpoint}{' (mutual TLS)' if mesh.tls else ''} (`ommatidia "
+            f"status --connect {mesh.endpoint}`{' --tls DIR' if mesh.tls else ''}), "
             f"{len(site.cameras)} camera agents, "
             f"{drones} drone agents, sim, evaluator")
         # what --restart brings back: the router and the agents, whose state the others

@@ -20,8 +20,8 @@ import numpy as np
 
 from camera_agent.manager import CameraTracker
 from camera_agent.video import (VIDEO_NOISE, VIDEO_TRACKER, Detector, FrameSource,
-                                HogDetector, HsvHistogram, OnnxDetector, OnnxReid,
-                                VideoCamera, VideoError)
+                                HsvHistogram, OnnxDetector, OnnxReid, VideoCamera,
+                                VideoError)
 
 from .evaluator import hypothesis_boxes
 from .ground_truth import GroundTruth, read_ground_truth
@@ -55,7 +55,6 @@ class TrackVideoWriter:
     as a change of colour."""
 
     def __init__(self, path: str | Path, fps: float, width: int, height: int):
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
         self.writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps,
                                       (width, height))
         if not self.writer.isOpened():
@@ -107,13 +106,19 @@ def open_camera(calibration: str, width: int, height: int):
     return camera
 
 
-def open_detector(spec: str, score_threshold: float | None, tiles: tuple[int, int]
+def open_detector(spec: str | None, score_threshold: float | None, tiles: tuple[int, int]
                   ) -> Detector:
-    """``hog`` for OpenCV's HOG, else an ONNX model's path; ``score_threshold`` None:
-    the detector's own default."""
-    threshold = {} if score_threshold is None else {"score_threshold": score_threshold}
+    """An ONNX model's path; ``score_threshold`` None: the detector's own default.
+    OpenCV's HOG people detector is not offered: OpenCV 5, what a default install
+    gets, no longer has it."""
+    if spec is None:
+        raise VideoError("no --detector: give an SSD ONNX person detector model, such as "
+                         "ssdlite_mobilenet_v2_coco.onnx")
     if spec.lower() == "hog":
-        return HogDetector(**threshold)
+        raise VideoError("--detector hog: OpenCV's HOG people detector is not offered "
+                         f"(OpenCV {cv2.__version__} has none); give an SSD ONNX model, such "
+                         "as ssdlite_mobilenet_v2_coco.onnx")
+    threshold = {} if score_threshold is None else {"score_threshold": score_threshold}
     return OnnxDetector(spec, tiles=tiles, **threshold)
 
 

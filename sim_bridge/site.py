@@ -16,8 +16,10 @@ Conventions follow :mod:`camera_agent.geometry` (x, y on the ground, z up, metre
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 import tomllib
+import typing
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -676,7 +678,9 @@ class Site(_Strict):
         known = [f.name for f in dataclasses.fields(TrackerConfig)]
         for key, value in values.items():
             if key not in known:
-                raise ValueError(f"unknown tracker setting '{key}' (known: {', '.join(known)})")
+                close = difflib.get_close_matches(key, known, n=1, cutoff=0.6)
+                raise ValueError(f"unknown tracker setting '{key}'" + (
+                    f"; did you mean `{close[0]}`?" if close else f" (known: {', '.join(known)})"))
             default = getattr(defaults, key)
             switch = isinstance(default, bool)
             if switch != isinstance(value, bool):
@@ -841,8 +845,40 @@ def _format_errors(label: str, err: ValidationError) -> str:
     lines = []
     for e in err.errors(include_url=False):
         reason = str(e["ctx"]["error"]) if e["type"] == "value_error" else e["msg"]
+        if e["type"] == "extra_forbidden":
+            reason = "not a key here" + _nearest_key(e["loc"])
         lines.append(f"{label}: {_format_loc(e['loc'])}: {reason}")
     return "\n".join(lines)
+
+
+def _nearest_key(loc: tuple) -> str:
+    """For an unknown key at ``loc``: "; did you mean `count`?" when a key of the table
+    it is in is spelt nearly so, else the table's keys."""
+    model: Any = Site
+    for part in loc[:-1]:
+        if isinstance(part, int):
+            continue
+        field = model.model_fields.get(part) if isinstance(model, type) and issubclass(
+            model, BaseModel) else None
+        if field is None:
+            return ""
+        model = _table_model(field.annotation)
+    if not (isinstance(model, type) and issubclass(model, BaseModel)):
+        return ""
+    names = list(model.model_fields)
+    close = difflib.get_close_matches(str(loc[-1]), names, n=1, cutoff=0.6)
+    return f"; did you mean `{close[0]}`?" if close else f"; the keys are {', '.join(names)}"
+
+
+def _table_model(annotation: Any) -> Any:
+    """The model a field's value is, or the items of its list are (None if neither)."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    for arg in typing.get_args(annotation):
+        inner = _table_model(arg)
+        if inner is not None:
+            return inner
+    return None
 
 
 def _resolve(name_or_path: str | Path, relative_to: Path | None) -> tuple[Path, str]:
@@ -918,6 +954,9 @@ def load_site(name_or_path: str | Path) -> Site:
     """
     path, label = _resolve(name_or_path, None)
     data = _read_tree(path, label, ())
+    if not data:
+        raise SiteError(f"{label}: the file is empty (a site needs name, bounds and "
+                        "cameras, or a base to take them from)")
     try:
         site = Site.model_validate(data, context={"root": path.parent})
     except ValidationError as exc:

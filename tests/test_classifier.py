@@ -156,7 +156,7 @@ def test_site_defaults_and_override(tmp_path):
     ("[classifier]\nsharpness = 0\n", "classifier.sharpness", "greater than 0"),
     ("[classifier]\npx_min = 50\n", "classifier", "need px_min < px_full"),
     ("[classifier]\nlogo_widht_m = 0.2\n", "classifier.logo_widht_m",
-     "Extra inputs are not permitted"),
+     "not a key here; did you mean `logo_width_m`?"),
     ("[pedestrians]\ncount = 2\nclasses = 5\n", "classifier",
      "pedestrians.classes must be even, got 5"),
 ])

@@ -68,6 +68,9 @@ def test_up_reproduces_run_exactly(tmp_path):
                            "--logs", str(logs)],
                           capture_output=True, text=True, timeout=240)
     assert mesh.returncode == 0, mesh.stderr[-3000:]
+    # it says where its router is, and how to look at the run from another terminal
+    assert re.search(r"up: router on (tcp/127\.0\.0\.1:\d+) \(`ommatidia status --connect "
+                     r"\1`\)", mesh.stderr), mesh.stderr[-3000:]
     local = subprocess.run([sys.executable, "-m", "services.cli", "run", "street-sparse",
                             "--frames", "60", "--seed", "2", "--json",
                             str(tmp_path / "run.json"), "--plot", "none", "--quiet"],
@@ -594,11 +597,12 @@ def test_settings_come_from_flags_then_environment_then_site(monkeypatch):
 
 
 def test_no_router_is_a_clear_error():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     res = subprocess.run([sys.executable, "-m", "services.cli", "status", "--connect",
-                          f"tcp/127.0.0.1:{free_port()}"], capture_output=True, text=True,
-                         timeout=60)
+                          endpoint], capture_output=True, text=True, timeout=60)
     assert res.returncode == 1
-    assert "cannot join the mesh" in res.stderr and "Traceback" not in res.stderr
+    assert res.stderr.strip() == (f"ommatidia: cannot join the mesh: no router at {endpoint}; "
+                                  "start one with `ommatidia router` or point --connect at it")
 
 
 def test_a_log_folder_that_cannot_be_made_is_a_clear_error(tmp_path):

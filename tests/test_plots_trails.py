@@ -11,8 +11,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.collections import LineCollection, PathCollection  # noqa: E402
 
 from services.cli import build_parser  # noqa: E402
-from services.plots import (DEFAULT_TRAIL_S, birds_eye, trail_segments,  # noqa: E402
-                            trail_start)
+from services.plots import (DEFAULT_TRAIL_S, birds_eye, frame_errors,  # noqa: E402
+                            trail_segments, trail_start)
 from sim_bridge.site import load_site  # noqa: E402
 
 
@@ -56,10 +56,34 @@ def test_the_plot_draws_the_window_fading_and_marks_the_last_frame(monkeypatch, 
         assert min(s[:, 0].min() for s in lines.get_segments()) == pytest.approx(16.0)
         alpha = lines.get_colors()[:, 3]
         assert alpha[0] < 0.2 and alpha[-1] > 0.55 and np.all(np.diff(alpha) > 0)
-    people, now = [c for c in ax.collections if isinstance(c, PathCollection)]
+    people, now, missed, false = [c for c in ax.collections if isinstance(c, PathCollection)]
     assert people.get_offsets().tolist() == [[pytest.approx(19.9), 2.5]]
     assert now.get_offsets().tolist() == [[pytest.approx(19.9), 2.7]]
+    assert len(missed.get_offsets()) == len(false.get_offsets()) == 0  # 20 cm apart
     assert "last 10 s (frames 60-99)" in ax.get_title()
+    assert "x 0 people missed, diamond 0 false tracks (1 m gate)" in ax.get_title()
+
+
+def test_the_last_frames_errors_are_the_scores_one_to_one_within_the_gate():
+    people = np.array([[0.0, 0.0], [5.0, 0.0], [10.0, 0.0]])
+    tracks = np.array([[0.3, 0.0], [0.5, 0.0], [9.2, 0.0], [20.0, 0.0]])
+    missed, false = frame_errors(people, tracks)
+    assert missed.tolist() == [False, True, False]  # 9.2 is 0.8 m from 10: inside the gate
+    assert false.tolist() == [False, True, False, True]  # the second on one person; afar
+    assert frame_errors(people, np.zeros((0, 2)))[0].all()
+
+
+def test_drones_are_drawn_as_their_paths(monkeypatch, tmp_path):
+    figures = []
+    monkeypatch.setattr(plt, "close", figures.append)
+    drones = [(f, "drone1", 20.0 + 0.2 * f, 10.0) for f in range(100)]
+    birds_eye(load_site("street"), [], [], tmp_path / "bev.png", "street", DEFAULT_TRAIL_S,
+              drones)
+    ax = figures[0].axes[0]
+    dashed = [line for line in ax.get_lines() if line.get_linestyle() == "--"]
+    assert len(dashed) == 1 and len(dashed[0].get_xdata()) == 40  # the last 10 s
+    assert "black: the drones' paths" in ax.get_title()
+
 
 
 def test_every_frame_on_request(monkeypatch, tmp_path):

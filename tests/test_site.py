@@ -121,7 +121,8 @@ def test_relative_base_and_trajectory_file(tmp_path):
     ('[[cameras]]\nid = "a"\nposition = [0, 0, 5]\nyaw_deg = 0\npitch_deg = 10\n'
      '[[cameras]]\nid = "b"\nposition = [0, 0, 5]\nyaw_deg = 0\npitch_deg = "steep"\n',
      "cameras[1].pitch_deg", "Input should be a valid number"),
-    ('[sensor]\np_detct_full = 0.5\n', "sensor.p_detct_full", "Extra inputs are not permitted"),
+    ('[sensor]\np_detct_full = 0.5\n', "sensor.p_detct_full",
+     "not a key here; did you mean `p_detect_full`?"),
     ('graph = [["cam1", "cam9"]]\n', "graph", "unknown camera id 'cam9'"),
     ('graph = [["cam1", "cam1"]]\n', "graph", "self loop"),
     ('edges = [[0, 7]]\n', "edges", "leaves the walkable area"),
@@ -137,7 +138,7 @@ def test_relative_base_and_trajectory_file(tmp_path):
     ('[measurement_noise]\nbox_noise_frac = -0.1\n', "measurement_noise.box_noise_frac",
      "greater than 0"),
     ('[measurement_noise]\nbox_noise = 0.1\n', "measurement_noise.box_noise",
-     "Extra inputs are not permitted"),
+     "not a key here; did you mean `box_noise_frac`?"),
     ('[tracker]\nmax_misses = -3\n', "tracker", "must be >= 0"),
     ('[tracker]\nmax_misses = 2.7\n', "tracker",
      "tracker setting 'max_misses' must be a whole number, got 2.7"),
@@ -168,7 +169,7 @@ pich_deg = 10
 """)
     message = str(pytest.raises(SiteError, load_site, path).value)
     assert f"{path}: cameras[0].pitch_deg: Field required" in message
-    assert f"{path}: cameras[0].pich_deg: Extra inputs are not permitted" in message
+    assert f"{path}: cameras[0].pich_deg: not a key here; did you mean `pitch_deg`?" in message
 
 
 def test_missing_file_and_bad_toml(tmp_path):

@@ -53,7 +53,8 @@ def test_a_wider_fence_admits_a_drone_further_out(tmp_path):
 
 
 @pytest.mark.parametrize("body, key, reason", [
-    ("[flight]\nmax_sped_m_s = 3\n", "flight.max_sped_m_s", "Extra inputs are not permitted"),
+    ("[flight]\nmax_sped_m_s = 3\n", "flight.max_sped_m_s",
+     "not a key here; did you mean `max_speed_m_s`?"),
     ("[flight]\nphysics_hz = 50\n", "flight.physics_hz", "greater than or equal to 100"),
     ("[flight]\nmax_speed_m_s = 0\n", "flight.max_speed_m_s", "greater than 0"),
     ('[flight]\nautopilot = "inav"\n', "flight.autopilot", "'ardupilot' or 'px4'"),
@@ -66,7 +67,8 @@ def test_a_wider_fence_admits_a_drone_further_out(tmp_path):
     ("[flight.estimate]\nyaw_bias_deg = -1\n", "flight.estimate.yaw_bias_deg",
      "greater than or equal to 0"),
     ("[flight.estimate]\nbias_time_s = 0\n", "flight.estimate.bias_time_s", "greater than 0"),
-    ("[flight.estimate]\nlag = 0.1\n", "flight.estimate.lag", "Extra inputs are not permitted"),
+    ("[flight.estimate]\nlag = 0.1\n", "flight.estimate.lag",
+     "not a key here; did you mean `lag_s`?"),
     ('[[drones]]\nid = "d9"\nstart = [-20.0, 5.0, 10.0]\n', "flight",
      "drone 0 ('d9') start [-20.0, 5.0, 10.0] is outside the geofence"),
 ])

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from camera_agent.video import (FrameSource, HogDetector, HsvHistogram, OnnxDetector,
+from camera_agent.video import (FrameSource, HsvHistogram, OnnxDetector,
                                 OnnxReid, VideoError)
 from services.export import TrackFileError, write_mot_boxes
 from services.ground_truth import read_cvml_boxes, read_ground_truth
@@ -221,23 +221,13 @@ def test_tiles_find_more_than_the_whole_frame(pets_frames):
     assert np.mean([a for a, _ in found]) > np.mean([b for _, b in found])
 
 
-@pytest.mark.skipif(not hasattr(cv2, "HOGDescriptor"),
-                    reason=f"OpenCV {cv2.__version__} has no HOGDescriptor (OpenCV 5 dropped "
-                           "it): a fact of the platform, checked by test_no_hog_is_a_clear_error")
-def test_hog_detector_boxes_are_inside_its_windows():
-    image = np.zeros((256, 128, 3), dtype=np.uint8)
-    cv2.rectangle(image, (44, 40), (84, 220), (200, 200, 200), -1)  # a pale upright blob
-    boxes, scores = HogDetector(score_threshold=-10).detect(image)  # every window it has
-    assert boxes.shape == (len(scores), 4)
-    assert ((boxes[:, 2] - boxes[:, 0]) / (boxes[:, 3] - boxes[:, 1]) < 0.5).all()
-
-
-@pytest.mark.skipif(hasattr(cv2, "HOGDescriptor"),
-                    reason=f"OpenCV {cv2.__version__} has HOG: the error for an OpenCV "
-                           "without it cannot show here")
-def test_no_hog_is_a_clear_error():
-    with pytest.raises(VideoError, match="no HOG people detector"):
-        HogDetector()
+def test_hog_is_not_offered_and_says_what_to_give_instead():
+    from services.video import open_detector
+    with pytest.raises(VideoError, match="--detector hog: OpenCV's HOG people detector is "
+                                         "not offered .* give an SSD ONNX model"):
+        open_detector("hog", None, (2, 1))
+    with pytest.raises(VideoError, match="no --detector: give an SSD ONNX person detector"):
+        open_detector(None, None, (2, 1))
 
 
 def test_missing_and_wrong_models_are_named(tmp_path):
@@ -286,6 +276,7 @@ def test_video_cli_tracks_the_start_of_pets(tmp_path, capsys):
     or different machine's onnxruntime."""
     import json
     out, metrics = tmp_path / "tracks.mp4", tmp_path / "run" / "metrics.json"
+    metrics.parent.mkdir()  # an output folder is never made silently
     assert _video_cli(VIDEO, "--calibration", PETS_CAMERA, "--detector", MODEL, "--gt",
                       PETS_GT, "--frames", 100, "--json", metrics, "--output", out,
                       "--quiet") == 0
