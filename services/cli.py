@@ -77,13 +77,16 @@ def metrics_table(rec: RunRecord) -> str:
         lines.append(f"classification ({who}), at the last frame: TC {percent(c['tc'])} of "
                      f"the trackers classified (belief > 0.95), P {percent(c['p'])} classified "
                      f"with their person's class; {when}")
-    if rec.drones:
-        d = rec.drones
-        lines.append(f"drones: {len(d['estimate_error_m'])} flew, MPC median "
+    d = rec.drones
+    if "mpc_median_ms" in d:  # flown in process: the flight figures are here
+        lines.append(f"drones: {len(flown_drones(rec))} flew, MPC median "
                      f"{d['mpc_median_ms']:.1f} ms (p95 {d['mpc_p95_ms']:.1f}), "
                      f"{d['geofence_breaches']} geofence breaches; "
                      + ", ".join(f"{k} {v:.1f} m from its viewpoint at the end"
                                  for k, v in d["distance_to_viewpoint_m"].items()))
+    elif d:  # over the mesh: the flight figures stay with the drones' agents
+        lines.append("drones: " + ", ".join(f"{k} reported {n} frames"
+                                            for k, n in d["frames_reported"].items()))
     t = rec.timing_ms
     lines.append(f"time: {t['total'] / 1e3:.1f} s total, camera cycle {t['camera_cycle']:.2f} ms, "
                  f"{rec.message_bytes['bytes_per_tracker']:.0f} bytes per tracker per message")
@@ -160,13 +163,19 @@ def emit(rec: RunRecord, args: argparse.Namespace, label: str) -> int:
     return 130 if rec.interrupted else 0
 
 
+def flown_drones(rec: RunRecord) -> list[str]:
+    """The drones of a run: those flown in process, or those that reported over the
+    mesh."""
+    return list(rec.drones.get("estimate_error_m") or rec.drones.get("frames_reported") or {})
+
+
 def run_name(rec: RunRecord) -> str:
     """What was run, as a file name: scene, mode, seed, and the drones and their policy,
     the static baseline or real time when they were part of it, so that no run's
     picture overwrites another's."""
     name = f"{rec.site.name}_{rec.mode}_seed{rec.seed}"
     if rec.drones:
-        name += f"_{len(rec.drones['estimate_error_m'])}drones"
+        name += f"_{len(flown_drones(rec))}drones"
     if rec.classification:
         name += f"_{rec.classification.get('policy', 'policy')}"
     if rec.realtime:
