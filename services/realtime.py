@@ -8,7 +8,7 @@ link's delay with jitter (``[mesh] delay_ms``, ``jitter_ms``); a camera fuses, a
 capture, the messages that have arrived since its previous one
 (:meth:`camera_agent.manager.CameraTracker.fuse` brings them to its capture time).  The
 pedestrians walk at the site's frame rate, as in `ommatidia run`; a capture between
-two of their frames sees them interpolated (:func:`sim_bridge.world.between`).  The
+two of their frames sees them interpolated (:func:`sim_bridge.world.at_instant`).  The
 network is scored
 at the site's frames: each camera's latest estimates, predicted from its capture time to
 the frame's instant as its own clock reads it, so that a camera's clock error and the
@@ -34,7 +34,7 @@ from camera_agent.tracks import TrackerConfig
 from protocol import decode, encode
 from sim_bridge.clocks import SAME_INSTANT_S, CameraClock, camera_clocks, capture_schedule
 from sim_bridge.site import Site
-from sim_bridge.world import World, between
+from sim_bridge.world import World, at_instant
 
 from .evaluator import Evaluator
 from .pipeline import RunRecord, _timing_summary
@@ -144,8 +144,7 @@ def run_realtime(site: Site, seed: int = 0, frames: int | None = None,
                     group.append(captures[next_capture][1])
                     next_capture += 1
                 t1 = time.perf_counter()
-                f = 1.0 if len(truths) == 1 else (tau - truths[0].time) / dt
-                seen = truths[-1] if abs(tau - now) <= SAME_INSTANT_S else between(*truths, f)
+                seen = at_instant(truths[0], truths[-1], tau)
                 sensed = {c: world.sense(c, seen) for c in group}
                 t2 = time.perf_counter()
                 sim += t2 - t1

@@ -41,7 +41,7 @@ from services.mesh import MeshError, MeshSettings, Stop, open_session, say
 from .autopilot import Fleet as AutopilotFleet
 from .clocks import SAME_INSTANT_S, camera_clocks, capture_schedule
 from .site import Site
-from .world import World, between
+from .world import World, at_instant
 
 EVALUATOR_ID = "evaluator"
 #: Longest wait, once every agent is live, for its sensor subscription to reach the sim.
@@ -166,7 +166,7 @@ class _OnTheClock:
     phase, clock offset and drift), each published when its time comes on the wall
     clock, numbered by the camera's own captures and stamped by its clock; a capture
     between two pedestrian frames sees them interpolated
-    (:func:`sim_bridge.world.between`), as in the in-process real-time world
+    (:func:`sim_bridge.world.at_instant`), as in the in-process real-time world
     (``services.realtime``).  Drones' frames go with the pedestrians' (their vehicles
     fly in real time anyway)."""
 
@@ -196,12 +196,10 @@ class _OnTheClock:
 
     def _publish_captures(self, until: float, stop: Stop) -> None:
         """Every static camera's captures up to true time ``until``."""
-        earlier, truth = self.truths[0], self.truths[-1]
         while self.captures and self.captures[0][0] <= until and not stop:
             tau, cam = self.captures.pop(0)
             self._wait_until(tau)
-            seen = (truth if abs(tau - truth.time) <= SAME_INSTANT_S
-                    else between(earlier, truth, (tau - earlier.time) / self.period))
+            seen = at_instant(self.truths[0], self.truths[-1], tau)
             sensed = dataclasses.replace(self.world.sense(cam, seen), frame=self.counts[cam])
             self.counts[cam] += 1
             self.pubs[cam].put(encode_sensor(sensor_message(sensed, None,

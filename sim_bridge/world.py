@@ -21,7 +21,7 @@ from .sensor import AppearanceModel, CameraSensor, SensorFrame
 from .site import Site
 from .walkers import GroundTruth, make_pedestrians
 
-__all__ = ["GroundTruth", "World", "between"]
+__all__ = ["GroundTruth", "World", "at_instant", "between"]
 
 
 class World:
@@ -117,3 +117,12 @@ def between(a: GroundTruth, b: GroundTruth, f: float) -> GroundTruth:
                        positions=mix("positions"), velocities=mix("velocities"),
                        headings=pick("headings"), radii=pick("radii"),
                        heights=pick("heights"), classes=pick("classes"))
+
+
+def at_instant(earlier: GroundTruth, later: GroundTruth, true_time: float) -> GroundTruth:
+    """The pedestrians at ``true_time``, between two consecutive frames of theirs (or
+    at ``later``'s instant, the only frame there is at the start): ``later`` itself at
+    its instant, else :func:`between` them."""
+    if abs(true_time - later.time) <= SAME_INSTANT_S:
+        return later
+    return between(earlier, later, (true_time - earlier.time) / (later.time - earlier.time))

@@ -17,7 +17,7 @@ from services.pipeline import run_scene
 from services.realtime import RealTime, run_realtime
 from sim_bridge.clocks import CameraClock
 from sim_bridge.site import load_site
-from sim_bridge.world import World, between
+from sim_bridge.world import World, at_instant, between
 from site_files import assert_site_error, street_variant
 
 ACCEL, SHAPE = 1.0, 0.01
@@ -193,6 +193,9 @@ def test_between_interpolates_the_people_in_both_frames():
         np.testing.assert_allclose(mid.positions[mid.ids == i][0], 0.5 * (pa + pb))
     assert mid.time == pytest.approx(0.5 * (a.time + b.time))
     assert between(a, b, 0.0) is a
+    assert at_instant(a, b, b.time) is b and at_instant(b, b, b.time) is b
+    np.testing.assert_array_equal(at_instant(a, b, 0.5 * (a.time + b.time)).positions,
+                                  mid.positions)
 
 
 def test_synchronous_timing_is_run_to_the_digit():
