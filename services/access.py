@@ -15,7 +15,8 @@ their links (sec. 6.1): the rules allow every link the site can ever have.  A st
 camera: its graph neighbours, its static-baseline ring neighbours, and every drone
 (any drone may become its closest); a drone: every camera and drone.  The services
 hear what they must: the simulator the estimates (its pacing), the evaluator the
-truth, estimates and tracks, the recorder everything, ``status`` the agents' status.
+truth, estimates and tracks, the recorder and the live view (``view``) everything,
+``status`` the agents' status.
 
 Every agent may show its own liveliness token and answer status queries on its own
 ``agents/<id>`` key, and see the others' tokens (the simulator paces on them).
@@ -66,6 +67,7 @@ def _rights(site: Site) -> dict[str, tuple[list[str], list[str]]]:
     rights["evaluator"] = ([], [keys.truth(name), keys.all_estimates(name),
                                 keys.all_tracks(name), keys.control(name)])
     rights["recorder"] = ([], [keys.everything(name)])
+    rights["view"] = ([], [keys.everything(name)])
     rights["status"] = ([], [])
     return rights
 

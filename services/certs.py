@@ -28,7 +28,7 @@ from .mesh import MeshError
 CA_NAME = "ca"
 ROUTER_ID = "router"
 #: the services' identities besides the site's cameras and drones
-SERVICE_IDS = (ROUTER_ID, "sim", "evaluator", "recorder", "status")
+SERVICE_IDS = (ROUTER_ID, "sim", "evaluator", "recorder", "view", "status")
 #: names the router's certificate answers to unless told others (local runs, compose)
 DEFAULT_ROUTER_NAMES = ("localhost", "127.0.0.1", "router")
 

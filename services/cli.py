@@ -19,8 +19,10 @@ from .export import TrackFileError
 from .mesh import MeshError
 from .pipeline import MODES, RunRecord, run_scene
 from .plots import DEFAULT_TRAIL_S
+from .recording import LogError
 from .replay import ReplayError
 from .report import ReportError
+from .view import ViewError
 
 DEFAULT_SCENE = "street-busy"
 #: train-policy's DAgger rounds and PPO steps after cloning: those of the shipped weights.
@@ -183,6 +185,22 @@ def run_name(rec: RunRecord) -> str:
     return name
 
 
+def open_network_view(args: argparse.Namespace, name: str, site=None,
+                      frame_rate_hz: float | None = None):
+    """The live view ``--view`` asks for (:mod:`services.view`), or None."""
+    if getattr(args, "view", None) is None:
+        return None
+    from .view import NetworkView, open_view
+    view = NetworkView(open_view(args.view, name), site, frame_rate_hz)
+    print(f"live view: {args.view or 'the Rerun viewer'}", file=sys.stderr)
+    return view
+
+
+def _close_view(view) -> None:
+    if view is not None:
+        view.close()
+
+
 def _check_drones(site, count: int) -> None:
     if count > len(site.drones):
         raise SiteError(f"{site.name}: --drones {count}, but the site has "
@@ -205,13 +223,22 @@ def cmd_run(args: argparse.Namespace) -> int:
         if args.mode != "collaborative" or args.drones or args.static_baseline:
             raise SiteError("--realtime runs the collaborative network of static cameras: "
                             "leave out --mode, --drones and --static-baseline")
+        if args.view is not None:
+            raise SiteError("--view shows frame-synchronous runs; watch a real-time one "
+                            "with `ommatidia up SCENE --realtime` and `ommatidia view SCENE`")
         timing = RealTime.of_site(site, args.delay_ms, args.jitter_ms)
         return emit(run_realtime(site, args.seed, args.frames, timing, progress=progress),
                     args, label + " real time")
-    rec = run_scene(site, args.mode, args.seed, args.frames,
-                    progress=progress, drones=args.drones,
-                    policy=args.policy, weights=args.weights,
-                    freeze_at=_freeze_at(args), static_baseline=args.static_baseline)
+    view = open_network_view(args, f"{site.name}-{args.mode}-seed{args.seed}",
+                             site.static_baseline() if args.static_baseline else site)
+    try:
+        rec = run_scene(site, args.mode, args.seed, args.frames,
+                        progress=progress, drones=args.drones,
+                        policy=args.policy, weights=args.weights,
+                        freeze_at=_freeze_at(args), static_baseline=args.static_baseline,
+                        watch=view.show if view is not None else None)
+    finally:
+        _close_view(view)
     return emit(rec, args, label)
 
 
@@ -330,8 +357,17 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def cmd_replay_log(args: argparse.Namespace) -> int:
-    from .recording import replay_log
-    rec = replay_log(args.log, load_site(args.site) if args.site else None)
+    from .recording import read_log, replay_log
+    from .view import MeshView
+    site = load_site(args.site) if args.site else None
+    view = None
+    if args.view is not None:
+        shown = site or read_log(args.log)[0].load_site()
+        view = open_network_view(args, f"{shown.name}-{Path(args.log).stem}", shown)
+    try:
+        rec = replay_log(args.log, site, MeshView(view.site, view) if view else None)
+    finally:
+        _close_view(view)
     return emit(rec, args, f"{rec.site.name} replayed from {args.log}")
 
 
@@ -441,13 +477,34 @@ def cmd_train_policy(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_view(args: argparse.Namespace) -> int:
+    from .mesh import Stop
+    from .view import MeshView
+    site = load_site(args.scene)
+    view = open_network_view(argparse.Namespace(view=args.view if args.view is not None
+                                                else ""), f"{site.name}-mesh", site)
+    try:
+        frames = MeshView(site, view).run(Stop(), _settings(args, "view", site),
+                                          until_end=args.until_end)
+    finally:
+        view.close()
+    print(f"view: showed {frames} frames of {site.name}", file=sys.stderr)
+    return 0
+
+
 def cmd_video(args: argparse.Namespace) -> int:
     from .video import metrics_table, open_video_run, run_video
     run = open_video_run(args)  # every file checked before the first frame
     label = f"video {Path(args.video).name}"
     total = args.frames or run.video.source.frame_count
-    rec = run_video(run.video, run.tracker, run.truth, args.frames, run.writer,
-                    None if args.quiet or not total else Progress(label))
+    view = open_network_view(args, f"video-{Path(args.video).stem}",
+                             frame_rate_hz=run.video.source.fps)
+    try:
+        rec = run_video(run.video, run.tracker, run.truth, args.frames, run.writer,
+                        None if args.quiet or not total else Progress(label),
+                        watch=view.show if view is not None else None)
+    finally:
+        _close_view(view)
     show_and_save(rec, metrics_table(rec), args.json)
     if args.output:
         print(f"annotated video: {args.output}")
@@ -481,9 +538,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from .replay import Grid, read_wildtrack, replay
     grid = Grid(args.grid_origin, args.cell, args.grid_width, args.unit, args.grid_height)
     dataset = read_wildtrack(args.dataset, grid)
-    rec = replay(dataset, grid, args.seed, args.fps,
-                 progress=None if args.quiet else Progress(f"replay {Path(args.dataset).name}"),
-                 detector=args.detector)
+    view = open_network_view(args, f"replay-{Path(args.dataset).name}", frame_rate_hz=args.fps)
+    try:
+        rec = replay(dataset, grid, args.seed, args.fps,
+                     progress=None if args.quiet else Progress(
+                         f"replay {Path(args.dataset).name}"),
+                     detector=args.detector, watch=view.show if view is not None else None)
+    finally:
+        _close_view(view)
     print(f"{rec.dataset}  format={args.format}  detector={rec.detector}  seed={rec.seed}  "
           f"frames={rec.frames}  "
           f"{rec.frame_rate_hz:g} fps  cameras={len(rec.graph)}")
@@ -609,6 +671,12 @@ def build_parser() -> argparse.ArgumentParser:
                        help="stop fusing a camera's observations of a person once its belief "
                             "passes 0.95 (default: keep updating, eq. 10)")
 
+    def view_flag(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--view", nargs="?", const="", default=None, metavar="FILE.rrd|URL",
+                       help="show the run live in 3-D (Rerun): alone, spawn the viewer; "
+                            "FILE.rrd, save it for `rerun FILE.rrd`; rerun+http://..., a "
+                            "viewer running elsewhere (needs ommatidia[view])")
+
     def baseline_flag(p: argparse.ArgumentParser) -> None:
         p.add_argument("--static-baseline", action="store_true",
                        help="the paper's static baseline (SC): the site's cameras and its "
@@ -670,6 +738,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="with --realtime: link delay (default: the site's [mesh] delay_ms)")
     run.add_argument("--jitter-ms", type=_non_negative_float, default=None, metavar="MS",
                      help="with --realtime: std of the delay (default: [mesh] jitter_ms)")
+    view_flag(run)
     run.set_defaults(func=cmd_run)
 
     def fault_flags(p: argparse.ArgumentParser) -> None:
@@ -814,10 +883,20 @@ def build_parser() -> argparse.ArgumentParser:
     mesh_flags(evaluate)
     evaluate.set_defaults(func=cmd_evaluate)
 
-    rec = sub.add_parser("record", help="store every agent's output on the mesh to a log")
+    view = sub.add_parser("view", help="show a site's mesh live in 3-D (Rerun): a running "
+                          "`up` or a deployment")
+    view.add_argument("scene", help="built-in scene name or site file")
+    view_flag(view)
+    view.add_argument("--until-end", action="store_true",
+                      help="stop at the sequence's end message (default: until Ctrl-C)")
+    mesh_flags(view)
+    view.set_defaults(func=cmd_view, plot="none")
+
+    rec = sub.add_parser("record", help="store every agent's output on the mesh to an MCAP "
+                         "file")
     rec.add_argument("scene")
-    rec.add_argument("--out", required=True, metavar="FILE",
-                     help="the log to create (never overwritten)")
+    rec.add_argument("--out", required=True, metavar="FILE.mcap",
+                     help="the recording to create (MCAP; never overwritten)")
     rec.add_argument("--json", metavar="PATH", help="also write the metrics as JSON")
     rec.add_argument("--policy", choices=POLICIES, default=DEFAULT_POLICY,
                      help="what the drones fly, for the classification label")
@@ -831,6 +910,7 @@ def build_parser() -> argparse.ArgumentParser:
                             help="score on this site (default: the one the log names)")
     replay_log.add_argument("--json", metavar="PATH")
     replay_log.add_argument("--out", metavar="DIR")
+    view_flag(replay_log)
     replay_log.set_defaults(func=cmd_replay_log, plot="none")
 
     status = sub.add_parser("status", help="list live agents and what they are doing")
@@ -857,7 +937,7 @@ def build_parser() -> argparse.ArgumentParser:
     baseline_flag(upp)
     fault_flags(upp)
     upp.add_argument("--record", metavar="FILE",
-                     help="also run the recorder: every agent's output to this log")
+                     help="also run the recorder: every agent's output to this MCAP file")
     upp.add_argument("--restart", action="store_true",
                      help="start a dead agent or router again (at most 5 times each) "
                           "instead of stopping everything")
@@ -933,6 +1013,7 @@ def build_parser() -> argparse.ArgumentParser:
     video.add_argument("--output", metavar="MP4", help="write the frames with the tracks "
                        "drawn (box and id) as an MP4 video")
     video.add_argument("--quiet", action="store_true", help="no progress bar")
+    view_flag(video)
     video.set_defaults(func=cmd_video)
     rp = sub.add_parser("replay", help="track a calibrated multi-camera dataset (WILDTRACK, "
                         "MultiviewX) from its annotated boxes and score it")
@@ -960,6 +1041,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--seed", type=int, default=0, help="the sensor model's noise")
     rp.add_argument("--json", metavar="PATH", help="write the metrics as JSON")
     rp.add_argument("--quiet", action="store_true", help="no progress bar")
+    view_flag(rp)
     rp.set_defaults(func=cmd_replay)
 
     rep = sub.add_parser("report", help="all sequences x modes x seeds, mean, as a table")
@@ -1066,10 +1148,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ommatidia: {err}", file=sys.stderr)
         return 1
     except (PolicyError, CalibrationError, ReplayError, VideoError, TrackFileError,
-            ReportError) as err:
+            ReportError, ViewError, LogError) as err:
         # VideoError, TrackFileError: a file of `ommatidia video` (video, model, ground
         # truth, output) that cannot be used; ReportError: a saved report that cannot
-        # be read back
+        # be read back; ViewError: a live view that cannot be opened; LogError: a
+        # recording that cannot be written or read
         print(f"ommatidia: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

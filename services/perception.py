@@ -65,8 +65,12 @@ class InProcessPerception:
         return {d: chooser.decide(poses, estimates[d], self.beliefs[d])
                 for d, chooser in self.choosers.items()}
 
+    def reported_beliefs(self, estimates: dict[str, TrackEstimates]) -> dict[str, np.ndarray]:
+        """Each classifying camera's class beliefs (n, G), rows as its ``estimates``."""
+        return {c: self.beliefs[c].beliefs(estimates[c].global_ids)[0] for c in self.classifiers}
+
     def score(self, truth: GroundTruth, estimates: dict[str, TrackEstimates]) -> None:
         """Add this frame to TC / P: each classifying camera's reported trackers."""
+        beliefs = self.reported_beliefs(estimates)
         self.scores.add(truth.time, truth.positions[:, :2], truth.classes, {
-            c: (estimates[c].x[:, :2], self.beliefs[c].beliefs(estimates[c].global_ids)[0])
-            for c in self.classifiers})
+            c: (estimates[c].x[:, :2], beliefs[c]) for c in self.classifiers})

@@ -23,6 +23,7 @@ from sim_bridge.world import World
 from .evaluator import Evaluator
 from .fleet import InProcessFleet
 from .perception import InProcessPerception
+from .view import FrameShot
 
 MODES = ("collaborative", "single-view", "centralized")
 
@@ -79,7 +80,8 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
               frames: int | None = None, config: TrackerConfig | None = None,
               progress: Callable[[int, int], None] | None = None,
               drones: int = 0, policy: str = DEFAULT_POLICY, weights=None,
-              freeze_at: float | None = None, static_baseline: bool = False) -> RunRecord:
+              freeze_at: float | None = None, static_baseline: bool = False,
+              watch: Callable[[FrameShot], None] | None = None) -> RunRecord:
     """Run one sequence end to end and score it (image plane per camera, ground plane
     for the network).  ``drones``: how many of the site's drones fly (in-process
     vehicles under the MPC) and track as cameras; they classify the people's logos and
@@ -89,7 +91,10 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
 
     ``static_baseline``: the paper's SC instead (:meth:`Site.static_baseline`, no
     drones): every static camera classifies, shares its evidence with its ring
-    neighbours, and TC / P are the median camera's (sec. 6.3)."""
+    neighbours, and TC / P are the median camera's (sec. 6.3).
+
+    ``watch``: called with every frame as the live view shows it
+    (:class:`services.view.FrameShot`)."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     if static_baseline:
@@ -149,8 +154,9 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
                 shared = central.estimates()
                 estimates = {c: shared for c in cam_ids}
                 reporters = {"central": shared}
+                published = {}
             else:
-                frame_bytes, frame_trackers = distributed_step(
+                frame_bytes, frame_trackers, published = distributed_step(
                     trackers, neighbours, truth.frame, truth.time, observations)
                 sent_bytes, sent_trackers = sent_bytes + frame_bytes, sent_trackers + frame_trackers
                 estimates = {c: trackers[c].estimates() for c in cam_ids}
@@ -162,6 +168,13 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
             t2 = time.perf_counter()
             evaluator.add(k, truth, {c: sensed[c].camera for c in cam_ids}, estimates, reporters)
             rec.drone_rows.extend((k, d, *sensed[d].camera.position[:2]) for d in drone_ids)
+            if watch is not None:
+                watch(FrameShot(
+                    k, truth.time, {c: s.camera for c, s in sensed.items()}, estimates,
+                    reporters, frozenset(drone_ids), {c: s.boxes for c, s in sensed.items()},
+                    (truth.ids, truth.positions[:, :2]),
+                    perception.reported_beliefs(estimates) if perception is not None else {},
+                    published))
             if perception is not None:
                 perception.score(truth, estimates)
             t3 = time.perf_counter()
@@ -194,11 +207,12 @@ def run_scene(site: Site, mode: str = "collaborative", seed: int = 0,
 
 
 def distributed_step(trackers: dict[str, CameraTracker], neighbours: dict[str, list[str]],
-                     frame: int, time: float, observations: dict[str, tuple]) -> tuple[int, int]:
+                     frame: int, time: float, observations: dict[str, tuple]
+                     ) -> tuple[int, int, dict[str, int]]:
     """One frame of the distributed tracker: every camera observes its detections
     (``observations``: camera id -> (camera, boxes, depth or None, features)), then
     fuses the encoded messages of its graph neighbours.  Returns the bytes and the
-    trackers the messages carried."""
+    trackers the messages carried, and each camera's message size."""
     for c, tracker in trackers.items():
         tracker.observe(frame, time, *observations[c])
     wire = {c: encode(tracker.outgoing()) for c, tracker in trackers.items()}
@@ -208,7 +222,7 @@ def distributed_step(trackers: dict[str, CameraTracker], neighbours: dict[str, l
         sent_bytes += sum(len(wire[n]) for n in neighbours[c])
         sent_trackers += sum(len(m.ids) for m in inbox)
         tracker.fuse(inbox)
-    return sent_bytes, sent_trackers
+    return sent_bytes, sent_trackers, {c: len(m) for c, m in wire.items()}
 
 
 def _neighbours(site: Site, mode: str, fleet, cam_ids: list[str]) -> dict[str, list[str]]:

@@ -79,19 +79,28 @@ def window_label(start: int, last: int, frame_rate_hz: float, everything: bool) 
     return f"last {seconds} (frames {start}-{last})"
 
 
+def frame_matches(people_xy: np.ndarray, tracks_xy: np.ndarray, gate_m: float = GROUND_GATE_M
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """The people (rows) and tracks (columns) matched one-to-one at one frame, nearest
+    first within the ``gate_m`` metre gate (as :class:`services.metrics.
+    GroundPlaneAccumulator` matches a frame)."""
+    from scipy.optimize import linear_sum_assignment
+    if not (len(people_xy) and len(tracks_xy)):
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    d = np.linalg.norm(people_xy[:, None] - tracks_xy[None], axis=2)
+    r, c = linear_sum_assignment(np.where(d <= gate_m, d, 1e6))
+    ok = d[r, c] <= gate_m
+    return r[ok], c[ok]
+
+
 def frame_errors(people_xy: np.ndarray, tracks_xy: np.ndarray, gate_m: float = GROUND_GATE_M
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Which people (n,) no track covers and which tracks (m,) cover nobody at one frame:
-    the misses and false tracks of the ground-plane score (one-to-one within the
-    ``gate_m`` metre gate, :class:`services.metrics.GroundPlaneAccumulator`)."""
-    from scipy.optimize import linear_sum_assignment
+    the misses and false tracks of the ground-plane score (:func:`frame_matches`)."""
     missed = np.ones(len(people_xy), dtype=bool)
     false = np.ones(len(tracks_xy), dtype=bool)
-    if len(people_xy) and len(tracks_xy):
-        d = np.linalg.norm(people_xy[:, None] - tracks_xy[None], axis=2)
-        r, c = linear_sum_assignment(np.where(d <= gate_m, d, 1e6))
-        ok = d[r, c] <= gate_m
-        missed[r[ok]], false[c[ok]] = False, False
+    rows, cols = frame_matches(people_xy, tracks_xy, gate_m)
+    missed[rows], false[cols] = False, False
     return missed, false
 
 

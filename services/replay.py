@@ -63,6 +63,7 @@ from sim_bridge.world import World
 from .evaluator import GroundPlaneScores, hypothesis_boxes, scoring_conventions
 from .metrics import IMAGE_IOU, ImagePlaneAccumulator, median_score
 from .pipeline import distributed_step
+from .view import FrameShot
 
 FORMATS = ("wildtrack",)
 #: What turns annotated boxes into detections: the sensor model, or the annotations
@@ -409,10 +410,12 @@ def replay(dataset: Dataset, grid: Grid, seed: int = 0,
            rate_hz: float = ANNOTATION_RATE_HZ, model: SensorModel = SensorModel(),
            config: TrackerConfig | None = None,
            progress: Callable[[int, int], None] | None = None,
-           detector: str = "sensor", noise: SensorNoise = SensorNoise()) -> ReplayRecord:
+           detector: str = "sensor", noise: SensorNoise = SensorNoise(),
+           watch: Callable[[FrameShot], None] | None = None) -> ReplayRecord:
     """Detect (``detector``, see ``DETECTORS``), track and score every annotated frame
     (see the module docstring).  ``model`` is the simulated detector's noise, ``noise``
-    what the trackers assume of it: their own figures, not copied from ``model``."""
+    what the trackers assume of it: their own figures, not copied from ``model``.
+    ``watch``: called with every frame as the live view shows it."""
     if detector not in DETECTORS:
         raise ReplayError(f"--detector: must be one of {', '.join(DETECTORS)}, got {detector!r}")
     start = _time.perf_counter()
@@ -447,7 +450,8 @@ def replay(dataset: Dataset, grid: Grid, seed: int = 0,
         observations = {}
         for v, (c, cam) in enumerate(cameras.items()):
             observations[c] = _detections(sensors[c], cam, frame, v, detector == "sensor")
-        frame_bytes, frame_trackers = distributed_step(trackers, graph, k, t, observations)
+        frame_bytes, frame_trackers, published = distributed_step(trackers, graph, k, t,
+                                                                  observations)
         central.step(k, t, observations)
         sent_bytes, sent_trackers = sent_bytes + frame_bytes, sent_trackers + frame_trackers
         estimates = {c: tr.estimates() for c, tr in trackers.items()}
@@ -457,6 +461,10 @@ def replay(dataset: Dataset, grid: Grid, seed: int = 0,
             shown = np.isfinite(frame.boxes[:, v, 0])
             image[c].add(frame.ids[shown], frame.boxes[shown, v],
                          *hypothesis_boxes(cam, estimates[c], model.max_range_m))
+        if watch is not None:
+            watch(FrameShot(k, t, cameras, estimates,
+                            detections={c: o[1] for c, o in observations.items()},
+                            truth=(frame.ids, frame.positions), sent_bytes=published))
         if progress:
             progress(k + 1, len(dataset.frames))
     per_camera = {c: acc.score() for c, acc in image.items()}

@@ -26,6 +26,7 @@ from camera_agent.video import (VIDEO_NOISE, VIDEO_TRACKER, Detector, FrameSourc
 from .evaluator import hypothesis_boxes
 from .ground_truth import GroundTruth, read_ground_truth
 from .metrics import ImagePlaneAccumulator
+from .view import FrameShot
 
 #: The IoU thresholds the image-plane scores are given at.
 IOU_THRESHOLDS = (0.5, 0.3)
@@ -148,7 +149,8 @@ def open_video_run(args) -> VideoRun:
 
 def run_video(video: VideoCamera, tracker: CameraTracker, truth: GroundTruth | None = None,
               frames: int | None = None, writer: TrackVideoWriter | None = None,
-              progress: Callable[[int, int], None] | None = None) -> VideoRecord:
+              progress: Callable[[int, int], None] | None = None,
+              watch: Callable[[FrameShot], None] | None = None) -> VideoRecord:
     """Track one camera's frames (at most ``frames``) and score the tracks' boxes
     against ``truth``.
 
@@ -163,7 +165,8 @@ def run_video(video: VideoCamera, tracker: CameraTracker, truth: GroundTruth | N
 
     A single camera has no neighbours: each frame is ``observe`` then ``fuse`` with no
     messages, the camera cycle of the in-process pipeline's single-view mode.  Ctrl-C
-    ends the run and keeps what was scored."""
+    ends the run and keeps what was scored.  ``watch``: called with every frame as the live view
+    shows it (the picture, detections and tracks; no ground truth on the ground)."""
     scores = {t: ImagePlaneAccumulator(t) for t in IOU_THRESHOLDS} if truth is not None else {}
     source, camera = video.source, video.camera
     total = frames or source.frame_count or 0
@@ -184,6 +187,11 @@ def run_video(video: VideoCamera, tracker: CameraTracker, truth: GroundTruth | N
                     accumulator.add(*scored)
             if writer is not None:
                 writer.write(frame.image, ids, hyp)
+            if watch is not None:
+                watch(FrameShot(frame.index, frame.time, {tracker.camera_id: camera},
+                                {tracker.camera_id: tracker.estimates()},
+                                detections={tracker.camera_id: seen.boxes},
+                                images={tracker.camera_id: frame.image}))
             seconds["tracker"] += t1 - t0
             seconds["scoring"] += time.perf_counter() - t1
             done += 1

@@ -78,6 +78,29 @@ def test_cli_replay_prints_the_table_and_writes_the_json(sample_replay):
     assert set(scoring["ground_rules"]) == {"ground_plane", "ground_plane_raw"}
 
 
+def test_the_live_view_of_a_replay_shows_its_calibrated_cameras_and_scored_tracks(tmp_path):
+    """`replay --view`: the view gets every frame, the datasets' calibrated cameras (their
+    own intrinsics) and the detections; what it logs reads back with Rerun's reader."""
+    rerun = pytest.importorskip("rerun.chunk")
+    from services.view import NetworkView, open_view
+    shots = []
+    view = NetworkView(open_view(str(tmp_path / "replay.rrd"), "replay"),
+                       frame_rate_hz=ANNOTATION_RATE_HZ)
+
+    def watch(shot):
+        shots.append(shot)
+        view.show(shot)
+    rec = replay(read_wildtrack(SAMPLE), Grid(), watch=watch)
+    view.close()
+    assert len(shots) == rec.frames == 10
+    assert set(shots[0].cameras) == set(shots[0].detections) == set(rec.graph)
+    assert sum(len(b) for b in shots[-1].detections.values()) > 50
+    assert sum(len(s.truth[0]) for s in shots) == 434  # the ground truth scored
+    chunks = rerun.RrdReader(tmp_path / "replay.rrd").stream().to_chunks()
+    assert {"/world/cameras/Camera1/image", "/world/cameras/Camera1/image/detections",
+            "/world/tracks", "/world/truth"} <= {c.entity_path for c in chunks}
+
+
 def test_the_replay_tracker_beats_the_depth_cameras_defaults():
     """REPLAY_TRACKER (see there) against the simulator's defaults on the same
     detections (seed 0, before velocity was left to the filter: 81.6 against 21.4)."""

@@ -66,8 +66,8 @@ def test_certs_make_a_ca_and_one_certificate_per_identity(site, tmp_path):
     from cryptography import x509
     from cryptography.x509.oid import NameOID
     made = make_certificates(site, tmp_path)
-    assert set(made) == {"router", "sim", "evaluator", "recorder", "status", "cam1", "cam2",
-                         "cam3", "cam4", "cam5", "drone1", "drone2"}
+    assert set(made) == {"router", "sim", "evaluator", "recorder", "view", "status", "cam1",
+                         "cam2", "cam3", "cam4", "cam5", "drone1", "drone2"}
     ca = x509.load_pem_x509_certificate((tmp_path / "ca.pem").read_bytes())
     for agent in made:
         files = files_of(tmp_path, agent)

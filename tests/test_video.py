@@ -292,6 +292,22 @@ def test_video_cli_tracks_the_start_of_pets(tmp_path, capsys):
     assert (video.get(cv2.CAP_PROP_FRAME_WIDTH), video.get(cv2.CAP_PROP_FRAME_HEIGHT)) == (768, 576)
 
 
+@needs(VIDEO, PETS_CAMERA, MODEL)
+def test_video_cli_shows_the_camera_live(tmp_path):
+    """`video --view FILE.rrd`: the camera's pictures, detections and tracks, read back
+    with Rerun's reader."""
+    rerun = pytest.importorskip("rerun.chunk")
+    path = tmp_path / "video.rrd"
+    assert _video_cli(VIDEO, "--calibration", PETS_CAMERA, "--detector", MODEL, "--frames",
+                      8, "--view", path, "--quiet") == 0
+    chunks = rerun.RrdReader(path).stream().to_chunks()
+    image = f"/world/cameras/{VIDEO.stem}/image"
+    assert {image, f"{image}/frame", f"{image}/detections", f"{image}/tracks",
+            "/world/tracks"} <= {c.entity_path for c in chunks}
+    frames = [c for c in chunks if c.entity_path == f"{image}/frame"]
+    assert sum(c.num_rows for c in frames) == 8
+
+
 @pytest.fixture
 def frames_768(tmp_path):
     """Two blank frames of PETS's size, as an image folder."""
