@@ -121,16 +121,20 @@ class Flight:
     # -- phases -----------------------------------------------------------------------------
     def take_off(self, progress: Callable[[str], None] = say, health_timeout_s: float = 120.0
                  ) -> None:
-        """Heartbeat, health, telemetry rates, arm and climb to the flight height, then
+        """Heartbeat, telemetry rates, health, arm and climb to the flight height, then
         the setpoint-following mode holding where the drone is.  A vehicle already armed
         in the air (this agent restarted in flight: the autopilot has held it since the
         link dropped) is taken over where it is: the autopilots refuse a takeoff then."""
         autopilot = self.link.wait_heartbeat(timeout_s=30.0)
         progress(f"{self.drone_id}: {autopilot.value} autopilot on {self.link.url}")
+        # an ArduPilot streams nothing but its heartbeat until asked, health included
+        by_stream = self.link.request_message_rates()
+        if by_stream:
+            progress(f"{self.drone_id}: message intervals refused; asked for "
+                     f"{', '.join(by_stream)} by data stream")
         waited = self.link.wait_healthy(health_timeout_s, on_progress=lambda s: progress(
             f"{self.drone_id}: {s}"))
         progress(f"{self.drone_id}: vehicle healthy after {waited:.1f} s")
-        self.link.request_message_rates()
         state = self.wait_state(timeout_s=5.0)
         if self.link.armed and state is not None and state[0][2] > AIRBORNE_M:
             progress(f"{self.drone_id}: already flying at {state[0][2]:.1f} m; taking over")
@@ -277,10 +281,12 @@ def run_drone(site: Site, drone_id: str, url: str, settings: MeshSettings | None
               viewpoint: np.ndarray | None, on_exit: str = "land", viewpoints: str = "own",
               policy: str = DEFAULT_POLICY, weights=None, freeze_at: float | None = None,
               deadline_ms: float = 100.0, health_timeout_s: float = 120.0,
-              faults: LinkFaults = LinkFaults()) -> int:
+              faults: LinkFaults = LinkFaults(), signing_key: bytes | None = None,
+              setup_signing: bool = False) -> int:
     """The whole drone process: ``viewpoint`` given -> `--goto` (no mesh); otherwise fly
     the viewpoints (``viewpoints``: "own", chosen by ``policy``, or "mesh") and track and
-    classify on the mesh until the run ends or Ctrl-C."""
+    classify on the mesh until the run ends or Ctrl-C.  ``signing_key``: MAVLink 2
+    signing both ways; ``setup_signing``: first give it to the vehicle."""
     from camera_agent.agent import CameraAgent
 
     stop = Stop()
@@ -296,9 +302,14 @@ def run_drone(site: Site, drone_id: str, url: str, settings: MeshSettings | None
     if viewpoint is not None:
         check_in_fence(Geofence.for_site(site.bounds, site.flight), viewpoint)
     link = FlightLink(url, on_link_change=lambda ok: say(
-        f"{drone_id}: MAVLink link {'back' if ok else 'lost: not streaming'}"))
+        f"{drone_id}: MAVLink link {'back' if ok else 'lost: not streaming'}"),
+        signing_key=None if setup_signing else signing_key)
     flight = Flight(site, drone_id, link)
     try:
+        if setup_signing:
+            link.wait_heartbeat(timeout_s=30.0)
+            link.setup_signing_on_vehicle(signing_key)
+            say(f"{drone_id}: gave the vehicle its MAVLink signing key (SETUP_SIGNING)")
         flight.take_off(health_timeout_s=health_timeout_s)
         if viewpoint is not None:
             goto(flight, viewpoint, stop=stop)

@@ -16,6 +16,11 @@ and keeps the latest message of each type, COMMAND_ACKs by command id and the ti
 last autopilot HEARTBEAT; it sends our own HEARTBEAT at 1 Hz (ArduPilot's GCS failsafe and
 PX4's data-link check need one), and it reconnects.  Callers' threads only send and wait.
 
+Telemetry: an ArduPilot sends nothing but its heartbeat until asked, so the agent asks
+(:meth:`FlightLink.request_message_rates`) as soon as the first heartbeat names the
+autopilot, before it waits for the vehicle's health, which it reads from those messages;
+a message asked for and not coming is named in what the vehicle still lacks.
+
 Link loss: :attr:`FlightLink.link_ok` turns False when no autopilot heartbeat has arrived
 for ``HEARTBEAT_TIMEOUT_S`` (2 s); the caller must then stop streaming setpoints (the
 autopilot's own failsafe takes over).  A TCP link is recreated after EOF, a reset, or
@@ -116,6 +121,62 @@ DEFAULT_RATES_HZ = {
     "HOME_POSITION": 1.0,
 }
 ARDUPILOT_EXTRA_RATES_HZ = {"EKF_STATUS_REPORT": 2.0}  # an ardupilotmega message
+# The legacy REQUEST_DATA_STREAM group of each message, as ArduPilot files them: the
+# fallback for an autopilot (or a router in between) that refuses or drops
+# MAV_CMD_SET_MESSAGE_INTERVAL.  A group's rate is the fastest asked of its messages.
+DATA_STREAM_OF = {
+    "SYS_STATUS": mavlink.MAV_DATA_STREAM_EXTENDED_STATUS,
+    "GPS_RAW_INT": mavlink.MAV_DATA_STREAM_EXTENDED_STATUS,
+    "EXTENDED_SYS_STATE": mavlink.MAV_DATA_STREAM_EXTENDED_STATUS,
+    "LOCAL_POSITION_NED": mavlink.MAV_DATA_STREAM_POSITION,
+    "GLOBAL_POSITION_INT": mavlink.MAV_DATA_STREAM_POSITION,
+    "ATTITUDE": mavlink.MAV_DATA_STREAM_EXTRA1,
+    "EKF_STATUS_REPORT": mavlink.MAV_DATA_STREAM_EXTRA3,
+}
+STREAM_GRACE_S = 3.0
+"""How long after asking a message may take to come before :meth:`FlightLink.
+health_missing` names it as asked for and not streaming."""
+
+
+SIGNING_KEY_SUFFIX = ".signing.key"
+"""A drone's MAVLink 2 signing key file, ``<drone>.signing.key`` (`ommatidia certs`)."""
+SIGNING_KEY_BYTES = 32
+
+
+class SigningKeyError(ValueError):
+    """A signing key file that cannot be used; the message names the file."""
+
+
+def read_signing_key(path: str | os.PathLike) -> bytes:
+    """The 32-byte MAVLink 2 signing key of a key file: 64 hex digits, as `ommatidia
+    certs` writes it (ArduPilot's SETUP_SIGNING takes the same 32 bytes)."""
+    try:
+        text = open(path, encoding="ascii").read().strip()
+    except OSError as err:
+        raise SigningKeyError(f"{path}: cannot read the signing key: {err.strerror}") from None
+    except UnicodeDecodeError:
+        raise SigningKeyError(f"{path}: not a signing key (expected 64 hex digits)") from None
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        key = b""
+    if len(key) != SIGNING_KEY_BYTES:
+        raise SigningKeyError(f"{path}: not a signing key (expected 64 hex digits, "
+                              f"{SIGNING_KEY_BYTES} bytes)")
+    if not any(key):
+        raise SigningKeyError(f"{path}: an all-zero key turns signing off; make a real one "
+                              "with `ommatidia certs`")
+    return key
+
+
+def write_signing_key(path: str | os.PathLike) -> None:
+    """A new random signing key, readable by its owner only; an existing file is kept
+    (a vehicle provisioned with it would no longer answer a new one)."""
+    if os.path.exists(path):
+        return
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(os.urandom(SIGNING_KEY_BYTES).hex() + "\n")
 
 
 class FlightError(RuntimeError):
@@ -200,8 +261,10 @@ class FlightLink:
     def __init__(self, url: str, *, source_system: int = 255,
                  source_component: int = mavlink.MAV_COMP_ID_MISSIONPLANNER,
                  mav_type: int = mavlink.MAV_TYPE_GCS, target_system: int | None = None,
-                 on_link_change: Callable[[bool], None] | None = None):
+                 on_link_change: Callable[[bool], None] | None = None,
+                 signing_key: bytes | None = None):
         self.url = url
+        self._signing_key = signing_key
         self._source = (source_system, source_component)
         self._mav_type = mav_type
         self._on_link_change = on_link_change
@@ -217,14 +280,16 @@ class FlightLink:
         self._last_heartbeat: float | None = None
         self._link_ok = False
         self._rates_hz: dict[str, float] = {}
+        self._asked_at: dict[str, float] = {}  # when each rate was last asked for
+        self._by_stream: set[str] = set()  # asked for by REQUEST_DATA_STREAM instead
         self._epoch = time.monotonic()
         self._stop = threading.Event()
         self._tcp_address = self._parse_tcp(url)
         self._conn: Any = None
         if self._tcp_address is None:
-            self._conn = mavutil.mavlink_connection(
+            self._conn = self._signed(mavutil.mavlink_connection(
                 url, source_system=source_system, source_component=source_component,
-                udp_timeout=UDP_CLIENT_TIMEOUT_S)
+                udp_timeout=UDP_CLIENT_TIMEOUT_S))
         self._thread = threading.Thread(target=self._run, name=f"mavlink {url}", daemon=True)
         self._thread.start()
 
@@ -339,7 +404,7 @@ class FlightLink:
         autopilot = self.autopilot
         if autopilot is None or not self.link_ok:
             return ["a heartbeat"]
-        missing = []
+        missing = self.silent_streams()
         if autopilot is Autopilot.ARDUPILOT:
             status = self.latest("SYS_STATUS")
             if status is None or not (status.onboard_control_sensors_health
@@ -357,11 +422,34 @@ class FlightLink:
             missing.append(f"a 3-D GPS fix (fix type {fix})")
         return missing
 
+    def silent_streams(self, grace_s: float = STREAM_GRACE_S) -> list[str]:
+        """The messages asked for (:meth:`request_message_rates`) more than ``grace_s``
+        ago that have not come since, in words: what the autopilot, or a router between
+        us, does not stream."""
+        now = time.monotonic()
+        with self._cond:
+            asked = dict(self._asked_at)
+            rates = dict(self._rates_hz)
+            received = dict(self._received_at)
+        return [f"{name} (asked for at {rates[name]:g} Hz, not streaming)"
+                for name, at in asked.items()
+                if now - at > grace_s and received.get(name, -math.inf) < at]
+
     # -- waiting ----------------------------------------------------------------------
     def wait_heartbeat(self, timeout_s: float = 10.0) -> Autopilot:
-        """Block until the link is up (a heartbeat within 2 s); returns the autopilot."""
-        self._wait_for(lambda: self._heartbeat_fresh(time.monotonic()), timeout_s,
-                       f"no heartbeat from {self.url}")
+        """Block until the link is up (a heartbeat within 2 s); returns the autopilot.
+        With a signing key, silence because of refused signatures says so."""
+        try:
+            self._wait_for(lambda: self._heartbeat_fresh(time.monotonic()), timeout_s,
+                           f"no heartbeat from {self.url}")
+        except FlightError:
+            refused = self.refused_signatures()
+            if refused:
+                raise FlightError(
+                    f"no heartbeat from {self.url}: {refused} messages from it failed the "
+                    "MAVLink signature check (is the key the vehicle's, and does the "
+                    "vehicle sign?)") from None
+            raise
         autopilot = self.autopilot
         assert autopilot is not None
         return autopilot
@@ -436,12 +524,26 @@ class FlightLink:
                     result = result_name(ack.result)
                     raise FlightError(f"{name} refused: {result}", name, result)
                 deadline = time.monotonic() + ack_timeout_s
-        raise FlightError(f"{name}: no COMMAND_ACK after {retries + 1} tries", name)
+        raise FlightError(f"{name}: no COMMAND_ACK after {retries + 1} tries"
+                          + self._unsigned_hint(), name)
 
-    def request_message_rates(self, rates_hz: dict[str, float] | None = None) -> None:
-        """Ask for telemetry rates with MAV_CMD_SET_MESSAGE_INTERVAL (message name -> Hz;
-        default :data:`DEFAULT_RATES_HZ`, plus EKF_STATUS_REPORT on ArduPilot).  The
-        rates are remembered and re-sent when the link recovers."""
+    def _unsigned_hint(self) -> str:
+        """Why a vehicle may not answer: it signs its messages, and we do not."""
+        with self._send_lock:
+            conn = self._conn
+        if self._signing_key is None and conn is not None and conn.mav.signing.sig_count:
+            return (" (the vehicle signs its MAVLink messages and may refuse unsigned "
+                    "ones: give the drone its key, --mavlink-key)")
+        return ""
+
+    def request_message_rates(self, rates_hz: dict[str, float] | None = None) -> list[str]:
+        """Ask for telemetry rates (message name -> Hz; default :data:`DEFAULT_RATES_HZ`,
+        plus EKF_STATUS_REPORT on ArduPilot), which an ArduPilot needs before it sends
+        anything but its heartbeat: MAV_CMD_SET_MESSAGE_INTERVAL per message, and for
+        those it refuses or leaves unanswered the REQUEST_DATA_STREAM group
+        (:data:`DATA_STREAM_OF`) at the fastest rate asked of its messages.  The rates
+        are remembered and asked for again when the link comes back (a reconnection, a
+        rebooted autopilot).  Returns the messages asked for by stream group."""
         if rates_hz is None:
             rates_hz = dict(DEFAULT_RATES_HZ)
             if self.autopilot is Autopilot.ARDUPILOT:
@@ -449,9 +551,33 @@ class FlightLink:
         for name, hz in rates_hz.items():
             if not hz > 0:
                 raise ValueError(f"rate for {name} must be positive, got {hz}")
-            self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, _message_id(name), 1e6 / hz)
+        by_stream = []
+        for name, hz in rates_hz.items():
+            try:
+                self.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, _message_id(name),
+                                  1e6 / hz, retries=1)
+            except FlightError as exc:
+                if name not in DATA_STREAM_OF:
+                    raise
+                log.info("%s: %s; asking for %s by its data stream", self.url, exc, name)
+                by_stream.append(name)
             with self._cond:
                 self._rates_hz[name] = hz
+                self._asked_at[name] = time.monotonic()
+                if name in by_stream:
+                    self._by_stream.add(name)
+        self._request_streams()
+        return by_stream
+
+    def _request_streams(self) -> None:
+        """REQUEST_DATA_STREAM for the groups of the messages asked for that way."""
+        with self._cond:
+            groups: dict[int, float] = {}
+            for name in self._by_stream:
+                group = DATA_STREAM_OF[name]
+                groups[group] = max(groups.get(group, 0.0), self._rates_hz[name])
+        for group, hz in groups.items():
+            self._send("request_data_stream", *self._target(), group, max(1, round(hz)), 1)
 
     def set_mode(self, mode: str) -> None:
         """Switch flight mode by name: ArduCopter's (``GUIDED``, ``LOITER``, ``LAND``, ...)
@@ -627,11 +753,15 @@ class FlightLink:
         """Re-send the remembered rates without waiting for acks (called by the receive
         thread, which cannot wait for what it receives itself)."""
         with self._cond:
-            rates = dict(self._rates_hz)
+            rates = {n: hz for n, hz in self._rates_hz.items() if n not in self._by_stream}
+            now = time.monotonic()
+            for name in self._asked_at:
+                self._asked_at[name] = now
         try:
             for name, hz in rates.items():
                 self._send("command_long", *self._target(), mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
                            0, _message_id(name), 1e6 / hz, 0, 0, 0, 0, 0)
+            self._request_streams()
         except FlightError as exc:
             log.debug("%s: %s", self.url, exc)
 
@@ -654,9 +784,48 @@ class FlightLink:
             log.debug("%s: connect failed: %s", self.url, exc)
             return False
         with self._send_lock:
-            self._conn = conn
+            self._conn = self._signed(conn)
         log.info("%s: connected", self.url)
         return True
+
+    def _signed(self, conn: Any) -> Any:
+        """``conn`` signing everything it sends and accepting only what is signed with
+        the key (MAVLink 2 signing), when there is a key."""
+        if self._signing_key is not None:
+            # a callback that refuses, rather than none, so that refusals are counted
+            conn.setup_signing(self._signing_key, sign_outgoing=True,
+                               allow_unsigned_callback=lambda mav, msg_id: False)
+        return conn
+
+    def refused_signatures(self) -> int:
+        """Messages from the vehicle dropped for a missing or wrong signature."""
+        with self._send_lock:
+            conn = self._conn
+        if conn is None or self._signing_key is None:
+            return 0
+        signing = conn.mav.signing
+        return signing.badsig_count + signing.reject_count
+
+    def setup_signing_on_vehicle(self, key: bytes) -> None:
+        """Give the vehicle ``key`` (SETUP_SIGNING, ArduPilot's convention: sent once
+        over a trusted link, USB say; the autopilot stores it and from then on takes
+        only messages signed with it), then sign this link with it too.  Sent on a link
+        without a key (a vehicle that has none sends unsigned messages); not
+        acknowledged by the protocol: :meth:`wait_heartbeat` afterwards checks it took."""
+        if self._signing_key is not None:
+            raise FlightError("this link is signed already: give the vehicle its key over "
+                              "a link without one")
+        with self._send_lock:
+            conn = self._conn
+        if conn is None:
+            raise FlightError(f"cannot send SETUP_SIGNING: not connected to {self.url}")
+        epoch_2015 = 1420070400
+        timestamp = int((time.time() - epoch_2015) * 1e5)  # signing time: 10 us since 2015
+        self._send("setup_signing", *self._target(), list(key), timestamp)
+        self._signing_key = key
+        with self._send_lock:
+            if self._conn is not None:
+                self._signed(self._conn)
 
     def _run(self) -> None:
         """The receive thread: (re)connect, read, send our heartbeat, track the link."""

@@ -21,6 +21,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from drone_agent.flight import SIGNING_KEY_SUFFIX, write_signing_key
 from sim_bridge.site import Site
 
 from .mesh import MeshError
@@ -63,12 +64,14 @@ def ca_certificate(folder: str | Path) -> Path:
     return Path(folder) / f"{CA_NAME}.pem"
 
 
-def missing(folder: str | Path, ids: list[str]) -> list[Path]:
-    """The files of the CA and of ``ids`` that ``folder`` lacks."""
+def missing(folder: str | Path, ids: list[str], drones: list[str] = ()) -> list[Path]:
+    """The files of the CA, of ``ids`` and the signing keys of ``drones`` that
+    ``folder`` lacks."""
     paths = [ca_certificate(folder)]
     for agent_id in ids:
         files = files_of(folder, agent_id)
         paths += [files.certificate, files.private_key]
+    paths += [Path(folder) / f"{d}{SIGNING_KEY_SUFFIX}" for d in drones]
     return [p for p in paths if not p.is_file()]
 
 
@@ -145,7 +148,8 @@ def make_certificates(site: Site, out: str | Path, days: int = 365,
                       router_names: tuple[str, ...] = DEFAULT_ROUTER_NAMES,
                       keep_ca_key: bool = True) -> list[str]:
     """A new CA in ``out`` (``ca.pem``, ``ca.key``) and a certificate and key per
-    identity of the site (``<id>.pem``, ``<id>.key``); the ids made.  An existing CA in
+    identity of the site (``<id>.pem``, ``<id>.key``); the ids made.  Every drone also
+    gets a MAVLink 2 signing key (``<drone>.signing.key``, kept if there is one).  An existing CA in
     ``out`` is reused, so adding a camera to the site and running it again keeps the
     other devices' certificates valid."""
     from cryptography import x509
@@ -186,6 +190,8 @@ def make_certificates(site: Site, out: str | Path, days: int = 365,
         files = files_of(out, agent_id)
         _write_key(files.private_key, key)
         _write_cert(files.certificate, cert)
+    for drone in site.drones:  # MAVLink 2 signing between drone agent and autopilot
+        write_signing_key(out / f"{drone.id}{SIGNING_KEY_SUFFIX}")
     if not keep_ca_key:
         ca_key_path.unlink()
     return made

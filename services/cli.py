@@ -12,6 +12,7 @@ from pathlib import Path
 from camera_agent.calibration import CalibrationError
 from camera_agent.video import VideoError
 from drone_agent.beliefs import CLASSIFIED_THRESHOLD
+from drone_agent.flight import SigningKeyError
 from drone_agent.viewpoints import DEFAULT_POLICY, POLICIES, PolicyError, ViewpointChooser
 from sim_bridge.site import SiteError, load_site
 
@@ -281,10 +282,20 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from sim_bridge.publisher import MavlinkSettings, run_sim
     site = _mesh_site(args)
     mavlink = None if args.no_drones or not site.drones else MavlinkSettings(
-        args.autopilot, args.mavlink_base_port, args.mavlink_host)
+        args.autopilot, args.mavlink_base_port, args.mavlink_host,
+        _signing_keys(site, args.mavlink_signing))
     return run_sim(site, args.seed, args.frames, _settings(args, "sim", site), args.wait_agents,
                    args.step_timeout, args.realtime, mavlink=mavlink,
                    await_agents=tuple(a for a in (args.wait_for or "").split(",") if a))
+
+
+def _signing_keys(site, folder: str | None) -> dict[str, bytes] | None:
+    """Every drone's MAVLink signing key from ``folder``, or None (no signing)."""
+    if folder is None:
+        return None
+    from drone_agent.flight import SIGNING_KEY_SUFFIX, read_signing_key
+    return {d.id: read_signing_key(Path(folder) / f"{d.id}{SIGNING_KEY_SUFFIX}")
+            for d in site.drones}
 
 
 def _faults(args: argparse.Namespace, site):
@@ -318,6 +329,7 @@ def cmd_camera(args: argparse.Namespace) -> int:
 
 def cmd_drone(args: argparse.Namespace) -> int:
     from drone_agent.agent import DroneError, parse_viewpoint, run_drone
+    from drone_agent.flight import read_signing_key
     site = load_site(args.scene)
     if args.id not in {d.id for d in site.drones}:
         raise SiteError(f"{site.name}: no drone {args.id!r} "
@@ -327,11 +339,16 @@ def cmd_drone(args: argparse.Namespace) -> int:
     except ValueError as err:
         raise SiteError(str(err)) from None
     settings = None if viewpoint is not None else _settings(args, args.id, site)
+    if args.setup_signing and not args.mavlink_key:
+        raise SiteError("--setup-signing gives the vehicle the key of --mavlink-key: give "
+                        "that too")
+    key = read_signing_key(args.mavlink_key) if args.mavlink_key else None
     try:
         return run_drone(site, args.id, args.mavlink, settings, viewpoint, args.on_exit,
                          viewpoints=args.viewpoints, policy=args.policy, weights=args.weights,
                          freeze_at=_freeze_at(args), deadline_ms=args.deadline_ms,
-                         health_timeout_s=args.health_timeout, faults=_faults(args, site))
+                         health_timeout_s=args.health_timeout, faults=_faults(args, site),
+                         signing_key=key, setup_signing=args.setup_signing)
     except DroneError as err:
         print(f"ommatidia: {err}", file=sys.stderr)
         return 1
@@ -481,6 +498,8 @@ def cmd_view(args: argparse.Namespace) -> int:
     from .mesh import Stop
     from .view import MeshView
     site = load_site(args.scene)
+    if args.static_baseline:
+        site = site.static_baseline()  # its ring of cameras, all static
     view = open_network_view(argparse.Namespace(view=args.view if args.view is not None
                                                 else ""), f"{site.name}-mesh", site)
     try:
@@ -814,6 +833,9 @@ def build_parser() -> argparse.ArgumentParser:
                           "site's [flight] autopilot)")
     sim.add_argument("--no-drones", action="store_true",
                      help="static cameras only: serve no autopilots")
+    sim.add_argument("--mavlink-signing", metavar="DIR",
+                     help="the autopilots take only MAVLink messages signed with their "
+                          "drone's key, DIR/<id>.signing.key (`ommatidia certs`)")
     baseline_flag(sim)
     mesh_flags(sim)
     sim.set_defaults(func=cmd_sim)
@@ -865,6 +887,13 @@ def build_parser() -> argparse.ArgumentParser:
                        help="frame-synchronous wait for neighbours' messages")
     drone.add_argument("--health-timeout", type=float, default=120.0, metavar="S",
                        help="how long to wait for a healthy vehicle")
+    drone.add_argument("--mavlink-key", metavar="FILE",
+                       help="sign every MAVLink message with this drone's key and take only "
+                            "signed ones (MAVLink 2 signing; DIR/<id>.signing.key of "
+                            "`ommatidia certs`)")
+    drone.add_argument("--setup-signing", action="store_true",
+                       help="with --mavlink-key: first give the vehicle the key "
+                            "(SETUP_SIGNING, over a trusted link such as USB)")
     fault_flags(drone)
     mesh_flags(drone)
     drone.set_defaults(func=cmd_drone)
@@ -889,6 +918,7 @@ def build_parser() -> argparse.ArgumentParser:
     view_flag(view)
     view.add_argument("--until-end", action="store_true",
                       help="stop at the sequence's end message (default: until Ctrl-C)")
+    baseline_flag(view)
     mesh_flags(view)
     view.set_defaults(func=cmd_view, plot="none")
 
@@ -1148,11 +1178,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ommatidia: {err}", file=sys.stderr)
         return 1
     except (PolicyError, CalibrationError, ReplayError, VideoError, TrackFileError,
-            ReportError, ViewError, LogError) as err:
+            ReportError, ViewError, LogError, SigningKeyError) as err:
         # VideoError, TrackFileError: a file of `ommatidia video` (video, model, ground
         # truth, output) that cannot be used; ReportError: a saved report that cannot
         # be read back; ViewError: a live view that cannot be opened; LogError: a
-        # recording that cannot be written or read
+        # recording that cannot be written or read; SigningKeyError: a MAVLink key file
         print(f"ommatidia: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -220,7 +220,8 @@ def log_folder(logs: str | None):
 def certificates(site: Site, tls: str | None):
     """The certificate folder to run with: None (plain TCP), a temporary folder of new
     certificates (``tls == ""``, removed afterwards), or ``tls`` itself, completed with
-    its CA (a new one if it has none) when an identity of the site has no files there."""
+    its CA (a new one if it has none) when an identity of the site has no files there
+    (or a drone no MAVLink signing key)."""
     from .certs import identities, make_certificates, missing
     if tls is None:
         yield None
@@ -229,7 +230,7 @@ def certificates(site: Site, tls: str | None):
             make_certificates(site, folder, days=1)
             yield folder
     else:
-        if missing(tls, identities(site)):
+        if missing(tls, identities(site), [d.id for d in site.drones]):
             make_certificates(site, tls)
         yield str(Path(tls).resolve())
 
@@ -270,10 +271,15 @@ def _up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | 
         if drones:
             base = free_port_block(len(site.drones), 10)
             sim_args += ["--autopilot", "ardupilot", "--mavlink-base-port", str(base)]
+            # over TLS the MAVLink links are signed too, with the certificates' drone keys
+            if mesh.tls:
+                sim_args += ["--mavlink-signing", mesh.tls]
             for i, drone in enumerate(site.drones[:drones]):
+                signed = (["--mavlink-key", str(Path(mesh.tls) / f"{drone.id}.signing.key")]
+                          if mesh.tls else [])
                 mesh.start(drone.id, "drone", scene, "--id", drone.id, "--mavlink",
                            f"tcp:127.0.0.1:{base + 10 * i}", "--deadline-ms", str(deadline_ms),
-                           *perception.drone_args(), *faults.args())
+                           *perception.drone_args(), *faults.args(), *signed)
         else:
             sim_args += ["--no-drones"]
         mesh.start("sim", *sim_args)
@@ -281,6 +287,8 @@ def _up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | 
             f"status --connect {mesh.endpoint}`{' --tls DIR' if mesh.tls else ''}), "
             f"{len(site.cameras)} camera agents, "
             f"{drones} drone agents, sim, evaluator")
+        say(f"up: to watch it in 3-D: `ommatidia view {scene} --connect {mesh.endpoint}"
+            f"{' --tls DIR' if mesh.tls else ''}`")
         # what --restart brings back: the router and the agents, whose state the others
         # hold too (a camera recovers its people from its neighbours' trackers, sec. 4.3);
         # not the sim, evaluator or recorder, whose runs would start again from nothing

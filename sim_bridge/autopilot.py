@@ -31,7 +31,11 @@ after start; arming before that is refused.  An armed drone that does not take o
 disarms after ``auto_disarm_s``.  Unknown commands get MAV_RESULT_UNSUPPORTED, bad
 parameters MAV_RESULT_DENIED; every COMMAND_LONG / COMMAND_INT gets a COMMAND_ACK.
 Telemetry rates follow MAV_CMD_SET_MESSAGE_INTERVAL, MAV_CMD_REQUEST_MESSAGE sends one
-message, and the legacy REQUEST_DATA_STREAM sets rates per ArduPilot stream group.
+message, and the legacy REQUEST_DATA_STREAM sets rates per ArduPilot stream group.  As
+the real ones do, the ArduPilot style sends nothing but its HEARTBEAT until a client
+asks for telemetry (the rates asked for then hold until the endpoint restarts, across
+reconnections, as ArduPilot keeps a serial port's rates), while the PX4 style streams
+its default set (:data:`DEFAULT_RATES_HZ`) unasked.
 Malformed bytes are counted and skipped (the parser resynchronises), messages that are
 not simulated (parameters, missions, ground stations' heartbeats) are ignored, and no
 input is fatal.
@@ -392,6 +396,7 @@ class EndpointStats:
     rejected_commands: int  # commands answered with anything but MAV_RESULT_ACCEPTED
     bad_messages: int       # stray bytes and frames failing their checks, or messages
     #                         whose handling failed
+    unsigned_refused: int = 0  # with signing on: messages without a valid signature
 
 
 class _Served:
@@ -448,7 +453,8 @@ class AutopilotEndpoint(_Served):
 
     def __init__(self, drone_id: str, vehicle: Vehicle, style: Style = "ardupilot",
                  port: int | None = None, *, bind_port: int | None = None,
-                 host: str = "127.0.0.1", system_id: int = 1):
+                 host: str = "127.0.0.1", system_id: int = 1,
+                 signing_key: bytes | None = None):
         if style not in STYLES:
             raise ValueError(f"unknown autopilot style '{style}' (known: {', '.join(STYLES)})")
         if not 1 <= system_id <= 255:
@@ -472,6 +478,13 @@ class AutopilotEndpoint(_Served):
             raise OSError(exc.errno, f"drone '{drone_id}': cannot open its {style} MAVLink "
                                      f"port {host}:{local}: {exc.strerror}") from exc
         self._mav = mavlink2.MAVLink(self._link, srcSystem=system_id, srcComponent=COMPONENT_ID)
+        # one signing state for what is sent and received, across reconnections (stream
+        # timestamps included: a replayed message stays refused)
+        self._signing = self._mav.signing
+        self._signing.allow_unsigned_callback = self._unsigned_allowed
+        if signing_key is not None:
+            self._require_signing(bytes(signing_key), None)
+        self._unsigned_refused = 0
         self._parser = self._new_parser()
         self._connections = 0
         self._lock = threading.RLock()
@@ -510,6 +523,7 @@ class AutopilotEndpoint(_Served):
             "SET_MODE": self._on_set_mode,
             "SET_POSITION_TARGET_LOCAL_NED": self._on_setpoint,
             "REQUEST_DATA_STREAM": self._on_request_data_stream,
+            "SETUP_SIGNING": self._on_setup_signing,
         }
         self._commands: dict[int, Callable[..., int]] = {
             mavlink2.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm_disarm,
@@ -553,7 +567,7 @@ class AutopilotEndpoint(_Served):
         """Counters of breaches, clamps and refusals (thread-safe)."""
         with self._lock:
             return EndpointStats(self.vehicle.breaches, self.vehicle.clamped, self._refused,
-                                 self._rejected, self._bad)
+                                 self._rejected, self._bad, self._unsigned_refused)
 
     def sockets(self) -> list[socket.socket]:
         """The sockets to wait on for inbound data."""
@@ -608,11 +622,41 @@ class AutopilotEndpoint(_Served):
             self._boot = now
         self._now = now
 
-    @staticmethod
-    def _new_parser() -> mavlink2.MAVLink:
+    def _new_parser(self) -> mavlink2.MAVLink:
         parser = mavlink2.MAVLink(None)
         parser.robust_parsing = True  # bad bytes become BAD_DATA messages, not exceptions
+        parser.signing = self._signing
         return parser
+
+    # -- MAVLink 2 signing (ArduPilot's way) ------------------------------------------------
+    def _require_signing(self, key: bytes, timestamp: int | None) -> None:
+        """From now on sign what is sent and take only messages signed with ``key``
+        (an all-zero key turns signing off, as ArduPilot's SETUP_SIGNING does)."""
+        if not any(key):
+            self._signing.secret_key, self._signing.sign_outgoing = None, False
+            log.warning("%s: MAVLink signing turned off", self.drone_id)
+            return
+        self._signing.secret_key, self._signing.sign_outgoing = key, True
+        epoch_2015 = 1420070400
+        now = int((time.time() - epoch_2015) * 1e5)  # signing time: 10 us since 2015
+        self._signing.timestamp = max(self._signing.timestamp, now, timestamp or 0)
+
+    def _unsigned_allowed(self, mav, msg_id: int) -> bool:
+        """With signing on, ArduPilot takes unsigned RADIO_STATUS only (a radio's own
+        link report); everything else unsigned or wrongly signed is refused, counted."""
+        if msg_id == mavlink2.MAVLINK_MSG_ID_RADIO_STATUS:
+            return True
+        self._unsigned_refused += 1
+        if self._now - self._last_refusal_log >= REFUSAL_LOG_INTERVAL_S:
+            self._last_refusal_log = self._now
+            log.warning("%s: refused a message without a valid signature (%d so far)",
+                        self.drone_id, self._unsigned_refused)
+        return False
+
+    def _on_setup_signing(self, msg) -> None:
+        if self._addressed_here(msg):
+            self._require_signing(bytes(msg.secret_key), msg.initial_timestamp)
+            log.info("%s: MAVLink signing key set by SETUP_SIGNING", self.drone_id)
 
     def _parse(self, chunk: bytes) -> list:
         """The messages decoded from ``chunk``.  Where a candidate frame fails its checks
@@ -633,6 +677,8 @@ class AutopilotEndpoint(_Served):
             if msg.get_type() != "BAD_DATA":
                 good.append(msg)
                 continue
+            if "signature" in str(getattr(msg, "reason", "")):
+                continue  # a whole frame, refused and counted (_unsigned_allowed)
             self._bad += 1
             if len(msg.data) > 1:
                 # buf[buf_index:] is what the parser has not consumed yet (pymavlink's
@@ -902,6 +948,11 @@ class AutopilotEndpoint(_Served):
         self._mav.statustext_send(severity, text.encode("ascii", "replace")[:50])
 
     def _default_interval(self, msg_id: int) -> float | None:
+        """What streams unasked: ArduPilot on a telemetry port sends only its heartbeat
+        until a ground station asks (its SRn_ stream rates are 0 on SITL's TCP port),
+        PX4 streams its link's default set."""
+        if self.style == "ardupilot" and msg_id != mavlink2.MAVLINK_MSG_ID_HEARTBEAT:
+            return None
         rate = DEFAULT_RATES_HZ.get(msg_id)
         return None if rate is None else 1.0 / rate
 
@@ -1117,7 +1168,8 @@ class Fleet(_Served):
     """
 
     def __init__(self, site: Site, *, style: Style | None = None, base_port: int | None = None,
-                 bind_base: int | None = None, host: str = "127.0.0.1", seed: int = 0):
+                 bind_base: int | None = None, host: str = "127.0.0.1", seed: int = 0,
+                 signing_keys: dict[str, bytes] | None = None):
         style = style or site.flight.autopilot
         if style not in STYLES:
             raise ValueError(f"unknown autopilot style '{style}' (known: {', '.join(STYLES)})")
@@ -1128,6 +1180,7 @@ class Fleet(_Served):
         self.site = site
         self.style: Style = style
         self.seed = seed
+        self.signing_keys = signing_keys or {}
         self.endpoints: dict[str, AutopilotEndpoint] = {}
         self._runner: _Runner | None = None
         try:
@@ -1140,16 +1193,17 @@ class Fleet(_Served):
     def _endpoint(self, i: int, drone_id: str, base_port: int | None, bind_base: int | None,
                   host: str) -> AutopilotEndpoint:
         vehicle = Vehicle.from_site(self.site, drone_id, self.seed)
+        key = self.signing_keys.get(drone_id)
         if self.style == "ardupilot":
             base = ARDUPILOT_TCP_BASE if base_port is None else base_port
             port = base + ARDUPILOT_PORT_STEP * i if base else 0
             return AutopilotEndpoint(drone_id, vehicle, "ardupilot", port, host=host,
-                                     system_id=i + 1)
+                                     system_id=i + 1, signing_key=key)
         remote = (PX4_REMOTE_BASE if base_port is None else base_port) + i
         local_base = PX4_LOCAL_BASE if bind_base is None else bind_base
         return AutopilotEndpoint(drone_id, vehicle, "px4", remote,
                                  bind_port=local_base + i if local_base else 0, host=host,
-                                 system_id=i + 1)
+                                 system_id=i + 1, signing_key=key)
 
     @property
     def ports(self) -> dict[str, int]:

@@ -113,11 +113,13 @@ class MavlinkSettings:
     """How the simulator serves the drones' autopilots: ``style`` (the site's
     ``[flight] autopilot`` when None) and ``base_port`` (ArduPilot: drone i on TCP
     base + 10 i, default 5760, 0 = free ports; PX4: drone i sends to UDP base + i,
-    default 14540) and ``host``, the address they bind (0.0.0.0 serves other hosts)."""
+    default 14540) and ``host``, the address they bind (0.0.0.0 serves other hosts);
+    ``signing_keys``: per drone, the MAVLink 2 signing key its autopilot requires."""
 
     style: str | None = None
     base_port: int | None = None
     host: str = "127.0.0.1"
+    signing_keys: dict[str, bytes] | None = None
 
 
 def run_sim(site: Site, seed: int, frames: int | None, settings: MeshSettings,
@@ -137,7 +139,8 @@ def run_sim(site: Site, seed: int, frames: int | None, settings: MeshSettings,
     if drones:
         try:
             autopilots = AutopilotFleet(site, style=mavlink.style, base_port=mavlink.base_port,
-                                        host=mavlink.host, seed=seed).start()
+                                        host=mavlink.host, seed=seed,
+                                        signing_keys=mavlink.signing_keys).start()
         except OSError as err:
             raise MeshError(f"sim: cannot serve the drones' MAVLink endpoints: {err}") from None
         say("sim: autopilots (" + autopilots.style + ") " + ", ".join(

@@ -146,7 +146,7 @@ def bridge(tmp_path):
     """Start a one-drone fleet on free loopback ports and connect a ground station."""
     running = []
 
-    def start(style="ardupilot", **flight):
+    def start(style="ardupilot", streams=True, **flight):
         site = load_site(site_file(tmp_path, **flight))
         if style == "ardupilot":
             fleet = Fleet(site, base_port=0)
@@ -157,6 +157,10 @@ def bridge(tmp_path):
                           bind_base=0)
         running.append((fleet.start(), gcs))
         gcs.recv("HEARTBEAT")
+        if style == "ardupilot" and streams:
+            # as a ground station does (MAVProxy, QGroundControl): an ArduPilot sends
+            # nothing but heartbeats until asked
+            gcs.mav.request_data_stream_send(1, 1, m.MAV_DATA_STREAM_ALL, 10, 1)
         # 10 Hz heartbeats and status, so that waiting for a mode, arming or health
         # change takes 0.1 s, not 1
         for msg_id in (m.MAVLINK_MSG_ID_HEARTBEAT, m.MAVLINK_MSG_ID_SYS_STATUS):
@@ -428,8 +432,10 @@ def test_message_intervals_and_data_streams(bridge):
     assert gcs.command(m.MAV_CMD_SET_MESSAGE_INTERVAL, attitude, -1) == ACCEPTED
     gcs.count("ATTITUDE", 0.1)
     assert gcs.count("ATTITUDE", 0.4) == 0
-    assert gcs.command(m.MAV_CMD_SET_MESSAGE_INTERVAL, attitude, 0) == ACCEPTED  # default 10 Hz
-    assert 4 <= gcs.count("ATTITUDE", 0.6) <= 8
+    # 0: back to the default, which on ArduPilot's telemetry port is off
+    assert gcs.command(m.MAV_CMD_SET_MESSAGE_INTERVAL, attitude, 0) == ACCEPTED
+    gcs.count("ATTITUDE", 0.1)
+    assert gcs.count("ATTITUDE", 0.4) == 0
     assert gcs.command(m.MAV_CMD_SET_MESSAGE_INTERVAL, 9999, 1000) == DENIED
     gcs.wait_healthy()
     gcs.mav.request_data_stream_send(1, 1, m.MAV_DATA_STREAM_POSITION, 25, 1)
@@ -437,6 +443,25 @@ def test_message_intervals_and_data_streams(bridge):
     gcs.mav.request_data_stream_send(1, 1, m.MAV_DATA_STREAM_ALL, 0, 0)
     gcs.count("SYS_STATUS", 0.1)
     assert gcs.count("SYS_STATUS", 0.5) == 0 and gcs.recv("HEARTBEAT")  # heartbeats go on
+
+
+def test_ardupilot_streams_nothing_but_heartbeats_until_asked_and_px4_does(bridge):
+    """As the real autopilots: ArduPilot on SITL's TCP port sends HEARTBEAT only until a
+    ground station asks for telemetry; PX4 streams its default set unasked.  A flight
+    stack that does not ask cannot fly an ArduPilot (tests/test_drone.py)."""
+    _, ardupilot = bridge("ardupilot", streams=False)
+    ardupilot.count("SYS_STATUS", 0.2)  # the fixture's own SYS_STATUS interval...
+    assert ardupilot.command(m.MAV_CMD_SET_MESSAGE_INTERVAL, m.MAVLINK_MSG_ID_SYS_STATUS,
+                             -1) == ACCEPTED  # ... taken back
+    heard = set()
+    deadline = time.monotonic() + 1.5
+    while time.monotonic() < deadline:
+        msg = ardupilot.conn.recv_match(blocking=True, timeout=0.1)
+        if msg is not None:
+            heard.add(msg.get_type())
+    assert heard <= {"HEARTBEAT", "COMMAND_ACK", "STATUSTEXT"} and "HEARTBEAT" in heard
+    _, px4 = bridge("px4")
+    assert px4.count("LOCAL_POSITION_NED", 0.6) >= 3
 
 
 def test_bad_input_never_stops_the_endpoint_and_clients_can_reconnect(bridge):

@@ -119,6 +119,25 @@ def test_mavsdk_flies_the_px4_style_autopilot_offboard():
     assert (stats.breaches, stats.refused_setpoints, stats.rejected_commands) == (0, 0, 0)
 
 
+def ask_for_telemetry(port: int) -> None:
+    """What sets an ArduPilot's telemetry rates on a real vehicle before MAVSDK connects
+    (its SRn_ parameters, or a ground station such as MAVProxy): MAVSDK asks only for
+    what its plugins' set_rate calls name, and an ArduPilot sends nothing but heartbeats
+    until asked.  The rates outlive this connection, as a serial port's do."""
+    from pymavlink import mavutil
+    gcs = mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}", source_system=254)
+    try:
+        assert gcs.wait_heartbeat(timeout=STEP_TIMEOUT_S) is not None
+        gcs.mav.request_data_stream_send(1, 1, mavutil.mavlink.MAV_DATA_STREAM_ALL, 10, 1)
+        gcs.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                  mavutil.mavlink.MAVLINK_MSG_ID_HOME_POSITION, 1e6, 0, 0,
+                                  0, 0, 0)
+        assert gcs.recv_match(type="COMMAND_ACK", blocking=True,
+                              timeout=STEP_TIMEOUT_S) is not None
+    finally:
+        gcs.close()
+
+
 def test_mavsdk_flies_the_ardupilot_style_autopilot_over_tcp():
     async def fly(fleet: Fleet):
         config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
@@ -135,6 +154,7 @@ def test_mavsdk_flies_the_ardupilot_style_autopilot_over_tcp():
             await land_and_disarm(telemetry, action)
 
     with Fleet(street(), style="ardupilot", base_port=0) as fleet:
+        ask_for_telemetry(fleet.ports["drone1"])
         asyncio.run(fly(fleet))
         stats = fleet.stats()["drone1"]
     assert (stats.breaches, stats.refused_setpoints, stats.rejected_commands) == (0, 0, 0)

@@ -217,6 +217,55 @@ def test_sim_and_drone_goto_as_separate_processes(style):
     assert "drone1: geofence breaches 0" in err, err[-2000:]
 
 
+def test_a_signing_sim_flies_a_signing_drone_and_refuses_an_unsigned_one(tmp_path):
+    """`sim --mavlink-signing DIR` with the keys of `ommatidia certs`: `drone --goto`
+    with its key flies; without it its commands go unanswered (refused and counted, the
+    autopilot says so) and the drone says why."""
+    certs = subprocess.run([sys.executable, "-m", "services.cli", "certs", "street-sparse",
+                            "--out", str(tmp_path)], capture_output=True, text=True, timeout=60)
+    assert certs.returncode == 0, certs.stderr
+    key = tmp_path / "drone1.signing.key"
+    mavlink, zenoh_port = free_port(), free_port()
+    sim = _cli("sim", "street-sparse", "--mesh-mode", "peer", "--listen",
+               f"tcp/127.0.0.1:{zenoh_port}", "--realtime", "--wait-agents", "0",
+               "--frames", "4000", "--autopilot", "ardupilot", "--mavlink-base-port",
+               str(mavlink), "--mavlink-signing", str(tmp_path))
+    url = f"tcp:127.0.0.1:{mavlink}"
+    try:
+        time.sleep(2.0)
+        assert sim.poll() is None, sim.stderr.read()
+        unsigned = subprocess.run(
+            [sys.executable, "-m", "services.cli", "drone", "street-sparse", "--id", "drone1",
+             "--mavlink", url, "--goto", "20,12,9,90"],
+            capture_output=True, text=True, timeout=120)
+        assert unsigned.returncode != 0
+        assert "the vehicle signs its MAVLink messages" in unsigned.stderr, unsigned.stderr
+        signed = subprocess.run(
+            [sys.executable, "-m", "services.cli", "drone", "street-sparse", "--id", "drone1",
+             "--mavlink", url, "--goto", "20,12,9,90", "--mavlink-key", str(key)],
+            capture_output=True, text=True, timeout=120)
+        assert signed.returncode == 0, signed.stderr[-2000:]
+    finally:
+        sim.send_signal(signal.SIGINT)
+        _, err = sim.communicate(timeout=30)
+    assert "refused a message without a valid signature" in err, err[-2000:]
+
+
+def test_bad_signing_flags_are_one_line(tmp_path):
+    def run(*args):
+        return subprocess.run([sys.executable, "-m", "services.cli", *args],
+                              capture_output=True, text=True, timeout=60)
+    bad = run("drone", "street-sparse", "--id", "drone1", "--mavlink", "tcp:127.0.0.1:9",
+              "--goto", "10,10,5,0", "--mavlink-key", str(tmp_path / "none.key"))
+    assert bad.returncode == 2 and "none.key: cannot read the signing key" in bad.stderr
+    bad = run("drone", "street-sparse", "--id", "drone1", "--mavlink", "tcp:127.0.0.1:9",
+              "--setup-signing")
+    assert bad.returncode == 2 and "--setup-signing gives the vehicle" in bad.stderr
+    bad = run("sim", "street-sparse", "--mavlink-signing", str(tmp_path))
+    assert bad.returncode == 2 and "drone1.signing.key: cannot read" in bad.stderr
+    assert all("Traceback" not in r.stderr for r in [bad])
+
+
 def test_goto_outside_the_fence_exits_non_zero_with_the_reason():
     drone = subprocess.run(
         [sys.executable, "-m", "services.cli", "drone", "street-sparse", "--id", "drone1",
@@ -394,3 +443,38 @@ def test_in_process_and_mesh_drones_assume_the_same_pose_uncertainty(monkeypatch
         assert assumed[d].pose_position_std_m > 0 and assumed[d].pose_yaw_std_deg > 0
         agent = CameraAgent(site, d, None, own_pose=lambda: (np.zeros(3), 0.0))
         assert agent.tracker.noise == assumed[d] == site.tracker_noise(d)
+
+
+def test_the_agent_flies_an_ardupilot_through_mavproxy_asking_for_its_own_telemetry(tmp_path):
+    """MAVProxy (a MAVLink router and ground station, PyPI's ``mavproxy``) between the
+    drone agent and an ArduPilot-style autopilot, told not to ask for telemetry itself
+    (``--streamrate -1``): the agent's own requests travel through it, the vehicle gets
+    healthy, takes off and reaches a viewpoint."""
+    mavproxy = [sys.executable, "-m", "MAVProxy.mavproxy"]
+    if subprocess.run([*mavproxy, "--help"], capture_output=True).returncode != 0:
+        pytest.fail("MAVProxy is missing: pip install -e '.[test]'")
+    vehicle = Vehicle.from_site(SITE, "drone1")
+    ep = AutopilotEndpoint("drone1", vehicle, "ardupilot", 0)
+    ep.start()
+    port = free_port()
+    router = subprocess.Popen(
+        [*mavproxy, f"--master=tcp:127.0.0.1:{ep.port}", f"--out=tcpin:127.0.0.1:{port}",
+         "--streamrate=-1", "--daemon", "--non-interactive", "--default-modules=",
+         f"--state-basedir={tmp_path}"], cwd=tmp_path, stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    link = None
+    try:
+        link = FlightLink(f"tcp:127.0.0.1:{port}")
+        f = Flight(SITE, "drone1", link)
+        said = []
+        f.take_off(progress=said.append, health_timeout_s=60)
+        viewpoint = np.array([9.0, 15.0, 6.0, 45.0])
+        goto(f, viewpoint, timeout_s=60)
+        assert math.dist(ep.flight_state().position, viewpoint[:3]) <= 0.5
+        assert any("vehicle healthy" in s for s in said)
+    finally:
+        if link is not None:
+            link.close()
+        router.terminate()
+        router.wait(10)
+        ep.stop()

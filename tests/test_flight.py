@@ -85,6 +85,7 @@ def test_ardupilot_guided_takeoff_targets_and_land(ardupilot):
     assert link.wait_heartbeat(5) is Autopilot.ARDUPILOT
     assert link.mode == "STABILIZE" and not link.armed
     link.request_message_rates()
+    link.request_message_rates({"POSITION_TARGET_LOCAL_NED": 10.0})  # the echo read below
     progress = []
     took = link.wait_healthy(10, on_progress=progress.append)
     assert took < 3.0
@@ -330,6 +331,30 @@ def test_tcp_heartbeat_loss_and_reconnect():
         ep.stop()
 
 
+def test_refused_message_intervals_fall_back_to_data_streams_and_silence_is_named():
+    """An autopilot (or a router) that refuses MAV_CMD_SET_MESSAGE_INTERVAL still streams
+    what REQUEST_DATA_STREAM asks for; one that ignores both is named in what the vehicle
+    lacks, message by message."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+    ep = endpoint("ardupilot")
+    ep._commands[mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL] = (
+        lambda *_: mavlink2.MAV_RESULT_UNSUPPORTED)
+    link = FlightLink(f"tcp:127.0.0.1:{ep.port}")
+    try:
+        link.wait_heartbeat(5)
+        asked = link.request_message_rates({"LOCAL_POSITION_NED": 20.0, "SYS_STATUS": 2.0})
+        assert asked == ["LOCAL_POSITION_NED", "SYS_STATUS"]
+        wait_until(lambda: link.message_age("LOCAL_POSITION_NED") < 0.2, 10, "position")
+        wait_until(lambda: link.latest("SYS_STATUS") is not None, 10, "status")
+        ep._handlers["REQUEST_DATA_STREAM"] = lambda msg: None  # deaf to both ways now
+        link.request_message_rates({"ATTITUDE": 10.0})
+        wait_until(lambda: link.silent_streams(grace_s=0.3) == [
+            "ATTITUDE (asked for at 10 Hz, not streaming)"], 10, "the silent stream named")
+    finally:
+        link.close()
+        ep.stop()
+
+
 def test_silent_tcp_peer_is_reconnected(monkeypatch):
     """An autopilot that hangs with its socket open sends no FIN: the link redials."""
     monkeypatch.setattr(flight, "TCP_STALE_S", 0.3)
@@ -376,3 +401,71 @@ def test_bad_urls_and_no_vehicle():
         assert not link.link_ok and link.autopilot is None and link.position_ned is None
     finally:
         link.close()
+
+
+KEY = bytes(range(1, 33))
+
+
+def test_signed_links_fly_and_unsigned_or_wrongly_signed_ones_are_refused():
+    """MAVLink 2 signing both ways: the agent's signed link gets a healthy vehicle; a
+    link without the key has its commands refused and counted; a wrong key is named."""
+    vehicle = Vehicle("d0", (0.0, 0.0), 90.0, FENCE, FLIGHT)
+    ep = AutopilotEndpoint("d0", vehicle, "ardupilot", 0, signing_key=KEY)
+    ep.start()
+    try:
+        signed = FlightLink(f"tcp:127.0.0.1:{ep.port}", signing_key=KEY)
+        signed.wait_heartbeat(5)
+        assert signed.request_message_rates() == []  # every interval acknowledged
+        signed.wait_healthy(10)
+        signed.close()
+        assert ep.stats().unsigned_refused == 0
+
+        plain = FlightLink(f"tcp:127.0.0.1:{ep.port}")
+        plain.wait_heartbeat(5)  # the autopilot's signed heartbeats read without a key
+        with pytest.raises(FlightError, match="no COMMAND_ACK"):
+            plain.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, retries=1)
+        plain.close()
+        assert ep.stats().unsigned_refused >= 2 and not ep.vehicle.armed
+
+        wrong = FlightLink(f"tcp:127.0.0.1:{ep.port}", signing_key=bytes(range(2, 34)))
+        with pytest.raises(FlightError, match="failed the MAVLink signature check"):
+            wrong.wait_heartbeat(3)
+        wrong.close()
+    finally:
+        ep.stop()
+
+
+def test_setup_signing_gives_an_unsigned_vehicle_its_key():
+    """ArduPilot's convention: SETUP_SIGNING over a trusted link stores the key; from
+    then on only signed messages are taken."""
+    ep = endpoint("ardupilot")
+    try:
+        link = FlightLink(f"tcp:127.0.0.1:{ep.port}")  # a vehicle without a key
+        link.wait_heartbeat(5)
+        link.setup_signing_on_vehicle(KEY)
+        wait_until(lambda: ep._signing.secret_key == KEY, 5, "the key stored")
+        assert link.request_message_rates({"ATTITUDE": 5.0}) == []  # signed now
+        link.wait_heartbeat(5)
+        link.close()
+        plain = FlightLink(f"tcp:127.0.0.1:{ep.port}")
+        plain.wait_heartbeat(5)
+        with pytest.raises(FlightError, match="no COMMAND_ACK"):
+            plain.command_long(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 30, 1e5, retries=0)
+        plain.close()
+    finally:
+        ep.stop()
+
+
+def test_signing_key_files(tmp_path):
+    path = tmp_path / "drone1.signing.key"
+    flight.write_signing_key(path)
+    key = flight.read_signing_key(path)
+    assert len(key) == 32 and (path.stat().st_mode & 0o777) == 0o600
+    flight.write_signing_key(path)  # kept: a provisioned vehicle knows only this one
+    assert flight.read_signing_key(path) == key
+    for text, says in (("abc", "expected 64 hex digits"), ("00" * 32, "all-zero key")):
+        (tmp_path / "bad.key").write_text(text)
+        with pytest.raises(flight.SigningKeyError, match=says):
+            flight.read_signing_key(tmp_path / "bad.key")
+    with pytest.raises(flight.SigningKeyError, match="cannot read the signing key"):
+        flight.read_signing_key(tmp_path / "missing.key")

@@ -136,21 +136,21 @@ def test_replay_log_shows_a_recording_as_it_was_scored(tmp_path):
 
 
 def test_ommatidia_view_shows_a_running_up_live(tmp_path):
-    path = tmp_path / "live.rrd"
-    up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "street-sparse",
-                           "--frames", "400", "--realtime"], stderr=subprocess.PIPE, text=True)
+    path, said = tmp_path / "live.rrd", tmp_path / "up.err"
+    with said.open("w") as err:  # a file, not a pipe nobody reads that could fill up
+        up = subprocess.Popen([sys.executable, "-m", "services.cli", "up", "street-sparse",
+                               "--frames", "400", "--realtime"], stderr=err, text=True)
     view = None
     try:
-        endpoint = None
-        for line in up.stderr:
-            found = re.search(r"router on (tcp/127\.0\.0\.1:\d+)", line)
-            if found:
-                endpoint = found.group(1)
-                break
-        assert endpoint, "up never said where its router is"
-        view = subprocess.Popen([sys.executable, "-m", "services.cli", "view", "street-sparse",
-                                 "--connect", endpoint, "--view", str(path)],
-                                stderr=subprocess.PIPE, text=True)
+        give_up, command = time.monotonic() + 120, None
+        while command is None and time.monotonic() < give_up and up.poll() is None:
+            found = re.search(r"`ommatidia (view street-sparse --connect tcp/[\d.:]+)`",
+                              said.read_text())
+            command = found.group(1).split() if found else None
+            time.sleep(0.2)
+        assert command, f"up never said how to view it: {said.read_text()[-2000:]}"
+        view = subprocess.Popen([sys.executable, "-m", "services.cli", *command,
+                                 "--view", str(path)], stderr=subprocess.PIPE, text=True)
         give_up = time.monotonic() + 120
         arrived, frames = set(), 0
         while time.monotonic() < give_up:
