@@ -16,6 +16,7 @@ from drone_agent.flight import SigningKeyError
 from drone_agent.viewpoints import DEFAULT_POLICY, POLICIES, PolicyError, ViewpointChooser
 from sim_bridge.site import SiteError, load_site
 
+from .devices import DeviceError
 from .export import TrackFileError
 from .mesh import MeshError
 from .pipeline import MODES, RunRecord, run_scene
@@ -409,7 +410,8 @@ def cmd_up(args: argparse.Namespace) -> int:
                             args.static_baseline)
     return up(site, args.scene, args.seed, args.frames, args.json, args.out,
               args.deadline_ms, args.port, args.drones, perception, _faults(args, site),
-              args.record, args.restart, args.tls, args.logs, args.realtime)
+              args.record, args.restart, args.tls, args.logs, args.realtime, args.devices,
+              args.netem, args.cut or [])
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -588,6 +590,19 @@ def _pair(flag: str):
         return x, y
     parse.__name__ = flag
     return parse
+
+
+def _cut(text: str) -> tuple[str, float, float]:
+    """An argparse type: ``DEVICE@START+SECONDS``."""
+    try:
+        device, times = text.split("@")
+        start, seconds = (float(v) for v in times.split("+"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected DEVICE@START+SECONDS, got {text!r}") from None
+    if not (device and start >= 0 and seconds > 0):
+        raise argparse.ArgumentTypeError(f"expected DEVICE@START+SECONDS with START >= 0 and "
+                                         f"SECONDS > 0, got {text!r}")
+    return device, start, seconds
 
 
 def _seed_list(text: str) -> tuple[int, ...]:
@@ -983,6 +998,17 @@ def build_parser() -> argparse.ArgumentParser:
                           "its own clock (clock_offset_ms, clock_drift_ppm), the cameras "
                           "fuse what has arrived at each frame, the evaluator scores by "
                           "stamps (docs/time.md); static cameras only")
+    upp.add_argument("--devices", choices=("host", "netns"), default="host",
+                     help="host: every process on this host's loopback (default); netns: "
+                          "each device in a Linux network namespace of its own, on a "
+                          "bridge, with a router of its own (root)")
+    upp.add_argument("--netem", metavar="QDISC",
+                     help="with --devices netns: the tc discipline on every device's link, "
+                          "e.g. 'netem delay 50ms 10ms loss 1%%'")
+    upp.add_argument("--cut", type=_cut, action="append", metavar="DEVICE@START+SECONDS",
+                     help="tests and benchmarks, with --devices netns: take DEVICE off the "
+                          "network START s after the simulator starts, for SECONDS "
+                          "(repeatable)")
     upp.set_defaults(func=cmd_up)
 
     bench = sub.add_parser("bench", help="per-module times next to the paper's, message sizes")
@@ -1178,11 +1204,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ommatidia: {err}", file=sys.stderr)
         return 1
     except (PolicyError, CalibrationError, ReplayError, VideoError, TrackFileError,
-            ReportError, ViewError, LogError, SigningKeyError) as err:
+            ReportError, ViewError, LogError, SigningKeyError, DeviceError) as err:
         # VideoError, TrackFileError: a file of `ommatidia video` (video, model, ground
         # truth, output) that cannot be used; ReportError: a saved report that cannot
         # be read back; ViewError: a live view that cannot be opened; LogError: a
-        # recording that cannot be written or read; SigningKeyError: a MAVLink key file
+        # recording that cannot be written or read; SigningKeyError: a MAVLink key file;
+        # DeviceError: a device network (`up --devices netns`) that cannot be made
         print(f"ommatidia: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

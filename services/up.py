@@ -13,12 +13,14 @@ baseline every camera of it classifies.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -137,6 +139,9 @@ class LocalMesh:
         if tls:
             self.env["OMMATIDIA_TLS"] = tls
         self.children: list[Child] = []
+        self.routers: list[Child] = []
+        # where the simulator serves the drones' autopilots, and where drones dial them
+        self.mavlink_bind = self.mavlink_address = "127.0.0.1"
 
     def start(self, name: str, *args: str, terminal: bool = False) -> Child:
         """Start ``ommatidia ARGS`` as ``name``; its output goes to the terminal with
@@ -145,14 +150,23 @@ class LocalMesh:
         self.children.append(child)
         return child
 
+    def command(self, name: str, args) -> tuple[list[str], dict]:
+        """The command line and environment of process ``name``."""
+        return ommatidia(*args), self.env
+
     def _spawn(self, name: str, args, terminal: bool = False) -> subprocess.Popen:
+        argv, env = self.command(name, args)
         if terminal:
-            return subprocess.Popen(ommatidia(*args), env=self.env)
+            return subprocess.Popen(argv, env=env)
         with contextlib.ExitStack() as files:  # the child keeps its own descriptor
             out = (subprocess.DEVNULL if self.logs is None
                    else files.enter_context(open(self.log_of(name), "a")))
-            return subprocess.Popen(ommatidia(*args), env=self.env, stdout=out,
-                                    stderr=subprocess.STDOUT)
+            return subprocess.Popen(argv, env=env, stdout=out, stderr=subprocess.STDOUT)
+
+    def joining(self, command: str) -> str:
+        """How to run ``ommatidia COMMAND`` against this mesh from another terminal."""
+        return (f"ommatidia {command} --connect {self.endpoint}"
+                + (" --tls DIR" if self.tls else ""))
 
     def log_of(self, name: str) -> Path:
         return self.logs / f"{name}.log"
@@ -172,10 +186,77 @@ class LocalMesh:
         """The router, once it accepts connections (None if it never does)."""
         secure = ["--tls", self.tls, "--site", self.scene] if self.tls else []
         router = self.start("router", "router", "--listen", self.endpoint, *secure)
+        self.routers = [router]
         return router if wait_for_port(self.port, router.proc, STARTUP_S) else None
 
     def stop(self) -> None:
         stop_all(self.children)
+
+
+class NamespacedMesh(LocalMesh):
+    """The processes of `up --devices netns`: each device's in its own network namespace
+    as a client of its own router, the routers linked to one another
+    (:mod:`services.devices`)."""
+
+    def __init__(self, network, logs: Path | None = None,
+                 cuts: list[tuple[str, float, float]] = ()):
+        """``cuts``: partitions, (device, seconds after the simulator starts, seconds
+        cut off), for tests and benchmarks."""
+        super().__init__(None, None, None, logs)
+        self.network = network
+        self.endpoint = next(iter(network.devices.values())).router
+        self.mavlink_bind, self.mavlink_address = "0.0.0.0", network.devices["sim"].address
+        self.cuts = list(cuts)
+        self._timers: list[threading.Timer] = []
+
+    def joining(self, command: str) -> str:
+        """From the host, through the first device's namespace: the routers' addresses
+        exist only inside the namespaces."""
+        first = next(iter(self.network.devices.values()))
+        return f"sudo ip netns exec {first.namespace} {super().joining(command)}"
+
+    def start(self, name: str, *args: str, terminal: bool = False) -> Child:
+        child = super().start(name, *args, terminal=terminal)
+        if name == "sim":  # the run's clock starts with the simulator
+            for device, at, seconds in self.cuts:
+                for delay, act, what in ((at, self.network.cut, "cut off"),
+                                         (at + seconds, self.network.heal, "back")):
+                    timer = threading.Timer(delay, self._partition, (act, device, what))
+                    timer.daemon = True
+                    timer.start()
+                    self._timers.append(timer)
+        return child
+
+    def _partition(self, act, device: str, what: str) -> None:
+        try:
+            act(device)
+            say(f"up: {device} {what}")
+        except Exception as err:  # the network is being removed: the run is over
+            say(f"up: could not change {device}'s link: {err}")
+
+    def stop(self) -> None:
+        for timer in self._timers:
+            timer.cancel()
+        super().stop()
+
+    def command(self, name: str, args) -> tuple[list[str], dict]:
+        device = self.network.devices[name.removeprefix("router-")]
+        return (self.network.command(device.name, ommatidia(*args)),
+                {**self.env, "OMMATIDIA_CONNECT": device.router})
+
+    def start_router(self) -> Child | None:
+        """A router per device, each linked to the routers started before it; the first
+        once every one accepts connections (None if one never does)."""
+        for name, device in self.network.devices.items():
+            config = self.logs / f"router-{name}.json"
+            config.write_text(json.dumps({"connect": {
+                "endpoints": self.network.routers_to_join(name)}}))
+            self.routers.append(self.start(f"router-{name}", "router", "--listen",
+                                           device.router, "--config", str(config)))
+        for router, device in zip(self.routers, self.network.devices.values()):
+            if not self.network.accepts(device.name, router.proc, STARTUP_S):
+                return None
+        return self.routers[0]
 
 
 def up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | None,
@@ -183,7 +264,8 @@ def up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | N
        drones: int = 0, perception: Perception = Perception(),
        faults: LinkFaults = LinkFaults(), record: str | None = None,
        restart: bool = False, tls: str | None = None, logs: str | None = None,
-       realtime: bool = False) -> int:
+       realtime: bool = False, devices: str = "host", netem: str | None = None,
+       cuts: list[tuple[str, float, float]] = ()) -> int:
     """Run everything; the evaluator's exit code, or the first failing child's.  With
     ``tls`` (a folder; "" for a temporary one) over mutual TLS and access control, with
     new certificates where the folder has none.  Every process but the evaluator (whose
@@ -191,9 +273,30 @@ def up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | N
     ``logs`` to a temporary folder, so that a process that dies still has its last
     lines printed.  ``realtime``: the simulator publishes at the site's frame rate
     whatever the agents do, each camera's frames stamped by its clock, and the cameras
-    fuse what has arrived at each frame (docs/time.md)."""
+    fuse what has arrived at each frame (docs/time.md).  ``devices`` "netns": every
+    device in a network namespace of its own with its own router, ``netem`` the ``tc``
+    discipline on each device's link (:mod:`services.devices`)."""
     if realtime and drones:
         raise SiteError("--realtime runs the static cameras: leave out --drones")
+    if devices == "netns":
+        from .devices import DeviceNetwork
+        if tls is not None:
+            raise SiteError("--devices netns runs the mesh over plain TCP: leave out --tls "
+                            "(the certificates name 127.0.0.1, not the devices' addresses)")
+        names = ["evaluator", "sim", *(c.id for c in site.cameras),
+                 *(d.id for d in site.drones[:drones]), *(["recorder"] if record else [])]
+        if unknown := [c for c, _, _ in cuts if c not in names]:
+            raise SiteError(f"--cut {unknown[0]}: not a device of this run (devices: "
+                            f"{', '.join(names)})")
+        with log_folder(logs) as log_dir, DeviceNetwork(names, netem) as network:
+            say(f"up: {len(names)} devices, each in network namespace {network.prefix}-<name>"
+                f" on bridge {network.bridge}" + (f", links shaped `{netem}`" if netem else ""))
+            return _up(site, scene, seed, frames, json_path, out_dir, deadline_ms,
+                       NamespacedMesh(network, log_dir, cuts), drones, perception,
+                       faults, record, restart, realtime)
+    if netem is not None or cuts:
+        raise SiteError("--netem and --cut act on the links of --devices netns: give that "
+                        "too")
     with certificates(site, tls) as folder, log_folder(logs) as log_dir:
         return _up(site, scene, seed, frames, json_path, out_dir, deadline_ms,
                    LocalMesh(port, folder, scene, log_dir), drones, perception, faults,
@@ -270,7 +373,8 @@ def _up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | 
             sim_args += ["--wait-for", ",".join(awaited)]
         if drones:
             base = free_port_block(len(site.drones), 10)
-            sim_args += ["--autopilot", "ardupilot", "--mavlink-base-port", str(base)]
+            sim_args += ["--autopilot", "ardupilot", "--mavlink-base-port", str(base),
+                         "--mavlink-host", mesh.mavlink_bind]
             # over TLS the MAVLink links are signed too, with the certificates' drone keys
             if mesh.tls:
                 sim_args += ["--mavlink-signing", mesh.tls]
@@ -278,27 +382,27 @@ def _up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | 
                 signed = (["--mavlink-key", str(Path(mesh.tls) / f"{drone.id}.signing.key")]
                           if mesh.tls else [])
                 mesh.start(drone.id, "drone", scene, "--id", drone.id, "--mavlink",
-                           f"tcp:127.0.0.1:{base + 10 * i}", "--deadline-ms", str(deadline_ms),
+                           f"tcp:{mesh.mavlink_address}:{base + 10 * i}", "--deadline-ms",
+                           str(deadline_ms),
                            *perception.drone_args(), *faults.args(), *signed)
         else:
             sim_args += ["--no-drones"]
         mesh.start("sim", *sim_args)
-        say(f"up: router on {mesh.endpoint}{' (mutual TLS)' if mesh.tls else ''} (`ommatidia "
-            f"status --connect {mesh.endpoint}`{' --tls DIR' if mesh.tls else ''}), "
-            f"{len(site.cameras)} camera agents, "
+        say(f"up: router on {mesh.endpoint}{' (mutual TLS)' if mesh.tls else ''} "
+            f"(`{mesh.joining('status')}`), {len(site.cameras)} camera agents, "
             f"{drones} drone agents, sim, evaluator")
-        say(f"up: to watch it in 3-D: `ommatidia view {scene} --connect {mesh.endpoint}"
-            f"{' --tls DIR' if mesh.tls else ''}`")
+        say(f"up: to watch it in 3-D: `{mesh.joining(f'view {scene}')}`")
         # what --restart brings back: the router and the agents, whose state the others
         # hold too (a camera recovers its people from its neighbours' trackers, sec. 4.3);
         # not the sim, evaluator or recorder, whose runs would start again from nothing
-        restartable = {router.name, *(c.id for c in site.cameras),
+        restartable = {*(r.name for r in mesh.routers), *(c.id for c in site.cameras),
                        *(d.id for d in site.drones[:drones])}
         while evaluator.proc.poll() is None:
             for child in mesh.children:
                 code = child.proc.poll()
                 # agents and the sim end by themselves (0) once the sequence is over
-                if code is None or child is evaluator or (code == 0 and child is not router):
+                if code is None or child is evaluator or (code == 0
+                                                          and child not in mesh.routers):
                     continue
                 if restart and child.name in restartable and child.restarts < MAX_RESTARTS:
                     say(f"up: {child.name} exited with code {code}; restarting it "
