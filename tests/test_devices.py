@@ -76,12 +76,18 @@ def test_a_shaping_string_tc_refuses_is_one_line_and_nothing_is_left():
 
 
 @needs_root
-def test_a_camera_cut_off_for_a_while_comes_back_and_the_run_completes(tmp_path):
+def test_a_camera_cut_off_for_a_while_comes_back_and_nothing_is_lost(tmp_path):
     logs = tmp_path / "logs"
     flags = ["street-sparse", "--frames", "200", "--seed", "2"]
+    log = tmp_path / "cut.mcap"
     cut = ommatidia("up", *flags, "--devices", "netns", "--cut", "cam2@3+6", "--json",
-                    str(tmp_path / "cut.json"), "--logs", str(logs))
+                    str(tmp_path / "cut.json"), "--logs", str(logs), "--record", str(log))
     assert cut.returncode == 0, cut.stderr[-3000:]
+    # the recorder, a device of its own, lost nothing: its recording scores the same
+    again = ommatidia("replay-log", str(log), "--json", str(tmp_path / "again.json"))
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert (json.loads((tmp_path / "again.json").read_text())["tracking"]
+            == json.loads((tmp_path / "cut.json").read_text())["tracking"])
     assert "up: cam2 cut off" in cut.stderr and "up: cam2 back" in cut.stderr
     assert left_behind(prefix_of(cut.stderr)) == []
     whole = ommatidia("run", *flags, "--quiet", "--plot", "none", "--json",
