@@ -96,6 +96,24 @@ def remove_all(prefix: str) -> None:
         _ip("link", "delete", name, check=False)
 
 
+def unavailable() -> str | None:
+    """Why this machine cannot make device networks (None if it can): Linux, root,
+    iproute2, and the kernel letting us make a namespace (a container without
+    CAP_NET_ADMIN does not)."""
+    if not sys.platform.startswith("linux"):
+        return "Linux network namespaces only"
+    if os.geteuid() != 0:
+        return "needs root (it creates network namespaces and a bridge): run it with sudo"
+    if shutil.which("ip") is None:
+        return "needs iproute2's `ip`"
+    probe = f"omprobe{os.getpid()}"
+    made = _ip("netns", "add", probe, check=False)
+    _ip("netns", "delete", probe, check=False)
+    if made.returncode != 0:
+        return f"cannot make a network namespace here: {made.stderr.strip()}"
+    return None
+
+
 class DeviceNetwork:
     """The namespaces, bridge and addresses of ``names`` (see the module docstring);
     a context manager that removes them all at its end."""

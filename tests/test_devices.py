@@ -5,7 +5,6 @@ behind after the end, a bad shaping string, or the run killed."""
 import json
 import os
 import re
-import shutil
 import signal
 import subprocess
 import sys
@@ -16,9 +15,8 @@ import pytest
 from services import devices
 from services.devices import DeviceError, DeviceNetwork, left_behind
 
-needs_root = pytest.mark.skipif(
-    not sys.platform.startswith("linux") or os.geteuid() != 0 or shutil.which("ip") is None,
-    reason="network namespaces need Linux, root and iproute2")
+WHY_NOT = devices.unavailable()
+needs_root = pytest.mark.skipif(WHY_NOT is not None, reason=f"--devices netns: {WHY_NOT}")
 
 
 def ommatidia(*args, **kw):
