@@ -12,7 +12,6 @@ from pathlib import Path
 from camera_agent.calibration import CalibrationError
 from camera_agent.video import VideoError
 from drone_agent.beliefs import CLASSIFIED_THRESHOLD
-from drone_agent.flight import SigningKeyError
 from drone_agent.viewpoints import DEFAULT_POLICY, POLICIES, PolicyError, ViewpointChooser
 from sim_bridge.site import SiteError, load_site
 
@@ -290,12 +289,22 @@ def cmd_sim(args: argparse.Namespace) -> int:
                    await_agents=tuple(a for a in (args.wait_for or "").split(",") if a))
 
 
+def _signing_key(path: Path | str) -> bytes:
+    """A MAVLink signing key file's key; a file that is not one is a one-line error
+    (the MAVLink module is loaded only by the commands that fly)."""
+    from drone_agent.flight import SigningKeyError, read_signing_key
+    try:
+        return read_signing_key(path)
+    except SigningKeyError as err:
+        raise SiteError(str(err)) from None
+
+
 def _signing_keys(site, folder: str | None) -> dict[str, bytes] | None:
     """Every drone's MAVLink signing key from ``folder``, or None (no signing)."""
     if folder is None:
         return None
-    from drone_agent.flight import SIGNING_KEY_SUFFIX, read_signing_key
-    return {d.id: read_signing_key(Path(folder) / f"{d.id}{SIGNING_KEY_SUFFIX}")
+    from drone_agent.flight import SIGNING_KEY_SUFFIX
+    return {d.id: _signing_key(Path(folder) / f"{d.id}{SIGNING_KEY_SUFFIX}")
             for d in site.drones}
 
 
@@ -330,7 +339,6 @@ def cmd_camera(args: argparse.Namespace) -> int:
 
 def cmd_drone(args: argparse.Namespace) -> int:
     from drone_agent.agent import DroneError, parse_viewpoint, run_drone
-    from drone_agent.flight import read_signing_key
     site = load_site(args.scene)
     if args.id not in {d.id for d in site.drones}:
         raise SiteError(f"{site.name}: no drone {args.id!r} "
@@ -343,7 +351,7 @@ def cmd_drone(args: argparse.Namespace) -> int:
     if args.setup_signing and not args.mavlink_key:
         raise SiteError("--setup-signing gives the vehicle the key of --mavlink-key: give "
                         "that too")
-    key = read_signing_key(args.mavlink_key) if args.mavlink_key else None
+    key = _signing_key(args.mavlink_key) if args.mavlink_key else None
     try:
         return run_drone(site, args.id, args.mavlink, settings, viewpoint, args.on_exit,
                          viewpoints=args.viewpoints, policy=args.policy, weights=args.weights,
@@ -375,17 +383,19 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def cmd_replay_log(args: argparse.Namespace) -> int:
-    from .recording import read_log, replay_log
+    from .recording import replay_log
     from .view import MeshView
-    site = load_site(args.site) if args.site else None
-    view = None
-    if args.view is not None:
-        shown = site or read_log(args.log)[0].load_site()
-        view = open_network_view(args, f"{shown.name}-{Path(args.log).stem}", shown)
+    opened = []
+
+    def view(site):
+        opened.append(open_network_view(args, f"{site.name}-{Path(args.log).stem}", site))
+        return MeshView(site, opened[0])
     try:
-        rec = replay_log(args.log, site, MeshView(view.site, view) if view else None)
+        rec = replay_log(args.log, load_site(args.site) if args.site else None,
+                         view if args.view is not None else None)
     finally:
-        _close_view(view)
+        for shown in opened:
+            shown.close()
     return emit(rec, args, f"{rec.site.name} replayed from {args.log}")
 
 
@@ -502,8 +512,7 @@ def cmd_view(args: argparse.Namespace) -> int:
     site = load_site(args.scene)
     if args.static_baseline:
         site = site.static_baseline()  # its ring of cameras, all static
-    view = open_network_view(argparse.Namespace(view=args.view if args.view is not None
-                                                else ""), f"{site.name}-mesh", site)
+    view = open_network_view(args, f"{site.name}-mesh", site)
     try:
         frames = MeshView(site, view).run(Stop(), _settings(args, "view", site),
                                           until_end=args.until_end)
@@ -705,8 +714,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="stop fusing a camera's observations of a person once its belief "
                             "passes 0.95 (default: keep updating, eq. 10)")
 
-    def view_flag(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--view", nargs="?", const="", default=None, metavar="FILE.rrd|URL",
+    def view_flag(p: argparse.ArgumentParser, default: str | None = None) -> None:
+        p.add_argument("--view", nargs="?", const="", default=default, metavar="FILE.rrd|URL",
                        help="show the run live in 3-D (Rerun): alone, spawn the viewer; "
                             "FILE.rrd, save it for `rerun FILE.rrd`; rerun+http://..., a "
                             "viewer running elsewhere (needs ommatidia[view])")
@@ -930,7 +939,7 @@ def build_parser() -> argparse.ArgumentParser:
     view = sub.add_parser("view", help="show a site's mesh live in 3-D (Rerun): a running "
                           "`up` or a deployment")
     view.add_argument("scene", help="built-in scene name or site file")
-    view_flag(view)
+    view_flag(view, default="")  # showing is what this command is for
     view.add_argument("--until-end", action="store_true",
                       help="stop at the sequence's end message (default: until Ctrl-C)")
     baseline_flag(view)
@@ -1204,12 +1213,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ommatidia: {err}", file=sys.stderr)
         return 1
     except (PolicyError, CalibrationError, ReplayError, VideoError, TrackFileError,
-            ReportError, ViewError, LogError, SigningKeyError, DeviceError) as err:
+            ReportError, ViewError, LogError, DeviceError) as err:
         # VideoError, TrackFileError: a file of `ommatidia video` (video, model, ground
         # truth, output) that cannot be used; ReportError: a saved report that cannot
         # be read back; ViewError: a live view that cannot be opened; LogError: a
-        # recording that cannot be written or read; SigningKeyError: a MAVLink key file;
-        # DeviceError: a device network (`up --devices netns`) that cannot be made
+        # recording that cannot be written or read; DeviceError: a device network (`up --devices netns`) that cannot be made
         print(f"ommatidia: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

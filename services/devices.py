@@ -119,13 +119,11 @@ class DeviceNetwork:
     a context manager that removes them all at its end."""
 
     def __init__(self, names: list[str], shaping: str | None = None):
-        if not sys.platform.startswith("linux"):
-            raise DeviceError("--devices netns: Linux network namespaces only")
-        if os.geteuid() != 0:
-            raise DeviceError("--devices netns needs root (it creates network namespaces "
-                              "and a bridge): run it with sudo")
-        if shutil.which("ip") is None or (shaping and shutil.which("tc") is None):
-            raise DeviceError("--devices netns needs iproute2's `ip` and `tc`")
+        why = unavailable()
+        if why is None and shaping and shutil.which("tc") is None:
+            why = "needs iproute2's `tc` to shape the links"
+        if why is not None:
+            raise DeviceError(f"--devices netns: {why}")
         self.prefix = f"om{secrets.token_hex(2)}"
         while left_behind(self.prefix):  # another run's (or a killed one's) names
             self.prefix = f"om{secrets.token_hex(2)}"
@@ -166,9 +164,8 @@ class DeviceNetwork:
             _ip("-n", d.namespace, "link", "set", "eth0", "up")
             _ip("-n", d.namespace, "link", "set", "lo", "up")
             if self.shaping:
-                done = subprocess.run(["ip", "netns", "exec", d.namespace, "tc", "qdisc", "add",
-                                       "dev", "eth0", "root", *self.shaping.split()],
-                                      capture_output=True, text=True, timeout=IP_TIMEOUT_S)
+                done = _ip("netns", "exec", d.namespace, "tc", "qdisc", "add", "dev", "eth0",
+                           "root", *self.shaping.split(), check=False)
                 if done.returncode != 0:
                     raise DeviceError(f"--netem {self.shaping!r}: tc refused it "
                                       f"({done.stderr.strip() or done.returncode}); nothing "

@@ -34,12 +34,16 @@ from __future__ import annotations
 import json
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 
 import msgpack
+from mcap.exceptions import EndOfFile, McapError
+from mcap.records import Channel, Message, Metadata
+from mcap.stream_reader import StreamReader
+from mcap.writer import Writer
 
 from drone_agent.viewpoints import DEFAULT_POLICY
 from protocol import (SCHEMA_VERSION, BeliefMessage, ControlMessage, EstimatesMessage,
@@ -100,7 +104,6 @@ class LogWriter:
     """Appends messages to an MCAP file, each written through to the OS at once."""
 
     def __init__(self, path: str | Path, header: LogHeader):
-        from mcap.writer import Writer
         self.path = Path(path)
         try:
             self.file = self.path.open("xb")  # never overwrite a log
@@ -166,9 +169,6 @@ def read_log(path: str | Path) -> tuple[LogHeader, Iterator[tuple[str, float, by
 
 
 def _read_mcap(path: Path, fh) -> tuple[LogHeader, Iterator[tuple[str, float, bytes]]]:
-    from mcap.exceptions import EndOfFile, McapError
-    from mcap.records import Channel, Message, Metadata
-    from mcap.stream_reader import StreamReader
     records = StreamReader(fh).records
     header = None
     try:
@@ -250,15 +250,17 @@ def _read_old_log(path: Path, fh) -> tuple[LogHeader, Iterator[tuple[str, float,
                     yield record["k"], record["t"], record["p"]
 
     return header, messages()
-def replay_log(path: str | Path, site: Site | None = None, view=None) -> RunRecord:
+def replay_log(path: str | Path, site: Site | None = None,
+               view: Callable[[Site], object] | None = None) -> RunRecord:
     """The metrics of a recorded run, scored as `ommatidia evaluate` scores them; marked
-    interrupted when the log stops before the sequence's end.  ``view``: a
-    :class:`services.view.MeshView` shown every message too, as if it had listened
-    live."""
+    interrupted when the log stops before the sequence's end.  ``view``: makes, from the
+    recording's site, a :class:`services.view.MeshView` shown every message too, as if
+    it had listened live."""
     header, messages = read_log(path)
     site = site or header.load_site()
     if site.name != header.site:
         raise LogError(f"{path}: recorded on site {header.site!r}, not {site.name!r}")
+    view = view(site) if view is not None else None
     evaluator = MeshEvaluator(site, MeshSettings(),
                               policy="static" if header.static_baseline else header.policy)
     last = 0.0

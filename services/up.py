@@ -25,6 +25,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from drone_agent.flight import SIGNING_KEY_SUFFIX
 from drone_agent.viewpoints import DEFAULT_POLICY
 from sim_bridge.site import Site, SiteError
 
@@ -379,7 +380,8 @@ def _up(site: Site, scene: str, seed: int, frames: int | None, json_path: str | 
             if mesh.tls:
                 sim_args += ["--mavlink-signing", mesh.tls]
             for i, drone in enumerate(site.drones[:drones]):
-                signed = (["--mavlink-key", str(Path(mesh.tls) / f"{drone.id}.signing.key")]
+                signed = (["--mavlink-key",
+                           str(Path(mesh.tls) / f"{drone.id}{SIGNING_KEY_SUFFIX}")]
                           if mesh.tls else [])
                 mesh.start(drone.id, "drone", scene, "--id", drone.id, "--mavlink",
                            f"tcp:{mesh.mavlink_address}:{base + 10 * i}", "--deadline-ms",
